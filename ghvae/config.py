@@ -1,0 +1,131 @@
+"""Model configuration: presets are YAML data, overridable per plan with a nested mapping."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import yaml
+
+from ghvae.errors import GhvaeError
+
+
+@dataclass(frozen=True)
+class ModuleSpec:
+    """One GHVAE module: its encoder halves H and W and outputs `channels` feature maps."""
+
+    channels: int
+    blocks: int = 1  # residual blocks in the encoder and, mirrored, in the decoder
+    latent_channels: int = 8  # C_Z of z^k
+    prior_channels: int = 32  # ConvLSTM width of the prior, also the posterior's hidden width
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """A K-module GHVAE (or the SVG'-style baseline, `kind: svg`)."""
+
+    kind: str = "ghvae"  # "ghvae" or "svg"
+    resolution: int = 64
+    modules: tuple[ModuleSpec, ...] = ()
+    action_dim: int = 4  # 0 = action-free
+    prior: str = "learned"  # "learned" or "uniform" (N(0, I), the paper's Ablation 4)
+    likelihood: str = "gaussian"  # "gaussian" (MSE, fixed variance) or "laplace" (L1)
+    beta: float = 1e-4  # KL weight, as in SVG
+    posterior_std: float = 0.1  # the posterior's fixed standard deviation (paper: for stability)
+    groups: int = 8  # GroupNorm groups (batch-size independent, so batch 1 behaves like batch 32)
+    svg: dict[str, Any] = field(default_factory=dict)  # baseline knobs, see ghvae.svg.SVGConfig
+
+    @property
+    def num_modules(self) -> int:
+        return len(self.modules)
+
+    def validate(self) -> None:
+        if self.kind not in ("ghvae", "svg"):
+            raise GhvaeError(f"model.kind must be 'ghvae' or 'svg', got {self.kind!r}")
+        if self.kind == "ghvae":
+            if not self.modules:
+                raise GhvaeError("model.modules: a GHVAE needs at least one module (K >= 1)")
+            if self.resolution % (2 ** len(self.modules)):
+                raise GhvaeError(
+                    f"model: resolution {self.resolution} is not divisible by 2^K = {2 ** len(self.modules)}; "
+                    "use fewer modules or a larger resolution"
+                )
+            for k, spec in enumerate(self.modules, start=1):
+                if spec.channels % self.groups:
+                    raise GhvaeError(
+                        f"model.modules[{k - 1}].channels must be a multiple of groups={self.groups}"
+                    )
+        if self.prior not in ("learned", "uniform"):
+            raise GhvaeError(f"model.prior must be 'learned' or 'uniform', got {self.prior!r}")
+        if self.likelihood not in ("gaussian", "laplace"):
+            raise GhvaeError(f"model.likelihood must be 'gaussian' or 'laplace', got {self.likelihood!r}")
+        if self.action_dim < 0:
+            raise GhvaeError("model.action_dim must be >= 0 (0 = action-free)")
+
+    def truncated(self, num_modules: int) -> ModelConfig:
+        """The same model with only its first `num_modules` modules (stage k of greedy training)."""
+        return dataclasses.replace(self, modules=self.modules[:num_modules])
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        data = dict(data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known - {"num_modules"}
+        if unknown:
+            raise GhvaeError(f"model config: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        data.pop("num_modules", None)
+        modules = []
+        for i, spec in enumerate(data.get("modules", ())):
+            if not isinstance(spec, dict):
+                raise GhvaeError(f"model.modules[{i}] must be a mapping, got {type(spec).__name__}")
+            spec_fields = {f.name for f in dataclasses.fields(ModuleSpec)}
+            bad = set(spec) - spec_fields
+            if bad:
+                raise GhvaeError(
+                    f"model.modules[{i}]: unknown field(s) {sorted(bad)}; known: {sorted(spec_fields)}"
+                )
+            modules.append(ModuleSpec(**spec))
+        data["modules"] = tuple(modules)
+        config = cls(**data)
+        config.validate()
+        return config
+
+
+PRESETS = ("tiny", "demo", "paper", "svg-demo")
+
+
+def preset_dict(name: str) -> dict[str, Any]:
+    if name not in PRESETS:
+        raise GhvaeError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    text = resources.files("ghvae.presets").joinpath(f"{name}.yaml").read_text()
+    return yaml.safe_load(text)
+
+
+def load_model_config(
+    preset: str, overrides: dict[str, Any] | None = None, num_modules: int | None = None
+) -> ModelConfig:
+    """A preset with `overrides` merged in; `num_modules` keeps the first K modules of the preset."""
+    data = preset_dict(preset)
+    for key, value in (overrides or {}).items():
+        if key == "modules" and isinstance(value, dict):
+            # per-module overrides: {index: {field: value}}
+            modules = [dict(m) for m in data["modules"]]
+            for index, fields in value.items():
+                modules[int(index)].update(fields)
+            data["modules"] = modules
+        else:
+            data[key] = value
+    if num_modules is not None:
+        if num_modules < 1:
+            raise GhvaeError(f"K must be >= 1, got {num_modules}")
+        if num_modules > len(data["modules"]):
+            raise GhvaeError(
+                f"preset {preset!r} defines {len(data['modules'])} modules; K = {num_modules} asked"
+            )
+        data["modules"] = data["modules"][:num_modules]
+    return ModelConfig.from_dict(data)

@@ -1,0 +1,308 @@
+"""The Greedy Hierarchical VAE (Wu et al., CVPR 2021), read top to bottom.
+
+A K-module model. Module k holds four sub-networks: an encoder h^{k-1} -> h^k (H, W halve, channels
+grow; h^0 is the frame), a decoder (its mirror: takes the skip h^k_t and the top-down signal, gives
+h^{k-1}_{t+1}, or the frame for k = 1), and a latent head with the prior (ConvLSTM over h^k_t and the
+tiled action -> Gaussian over z^k_{t+1}) and the posterior (h^k_{t+1} -> mean of z^k_{t+1}, with a fixed
+standard deviation). Only the top module's latent head is used. Its `project` maps z^k to the shape of
+h^k, the top-down input of decoder k (our decision where the paper is silent; dropped, like the rest of
+the head, once a module is added above). Actions enter the prior only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from ghvae.actions import ActionNormalization
+from ghvae.config import ModelConfig, ModuleSpec
+from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like
+from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
+
+
+class Encoder(nn.Module):
+    """h^{k-1}_t -> h^k_t: a stride-2 convolution, then residual blocks."""
+
+    def __init__(self, in_channels: int, spec: ModuleSpec, groups: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(in_channels, spec.channels, 4, stride=2, padding=1),
+            *[ResBlock(spec.channels, groups) for _ in range(spec.blocks)],
+            norm(spec.channels, groups),
+            nn.SiLU(),
+        )
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(h)
+
+
+class Decoder(nn.Module):
+    """(h^k_t, top-down signal shaped like h^k) -> h^{k-1}_{t+1}, or the frame x_{t+1} when k = 1."""
+
+    def __init__(self, out_channels: int, spec: ModuleSpec, groups: int, is_bottom: bool) -> None:
+        super().__init__()
+        layers: list[nn.Module] = [
+            nn.Conv2d(2 * spec.channels, spec.channels, 3, padding=1),
+            *[ResBlock(spec.channels, groups) for _ in range(spec.blocks)],
+            norm(spec.channels, groups),
+            nn.SiLU(),
+            nn.ConvTranspose2d(spec.channels, out_channels, 4, stride=2, padding=1),
+        ]
+        layers += [nn.Sigmoid()] if is_bottom else [norm(out_channels, groups), nn.SiLU()]
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, skip: torch.Tensor, top_down: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([skip, top_down], dim=1))
+
+
+class LatentHead(nn.Module):
+    """Prior, posterior and top-down projection of z^k: used only while module k is the top."""
+
+    def __init__(self, spec: ModuleSpec, action_dim: int, learned_prior: bool, posterior_std: float) -> None:
+        super().__init__()
+        p, z = spec.prior_channels, spec.latent_channels
+        self.posterior_std = posterior_std
+        self.posterior = nn.Sequential(
+            nn.Conv2d(spec.channels, p, 3, padding=1), nn.SiLU(), nn.Conv2d(p, z, 3, padding=1)
+        )
+        self.prior_cell = ConvLSTMCell(spec.channels + action_dim, p) if learned_prior else None
+        self.prior_out = nn.Conv2d(p, 2 * z, 3, padding=1) if learned_prior else None
+        self.project = nn.Conv2d(z, spec.channels, 3, padding=1)
+        self.latent_channels = z
+
+    def posterior_of(self, h_next: torch.Tensor) -> Gaussian:
+        mean = self.posterior(h_next)
+        return Gaussian(mean, torch.full_like(mean, self.posterior_std))
+
+    def prior_step(
+        self, h: torch.Tensor, action: torch.Tensor, state: tuple | None
+    ) -> tuple[Gaussian, tuple | None]:
+        """One step of the recurrent prior: (h^k_t, a_t, state) -> p(z^k_{t+1}), next state."""
+        if self.prior_cell is None:  # uniform prior N(0, I): ignores history and actions
+            shape = (h.shape[0], self.latent_channels, h.shape[-2], h.shape[-1])
+            return standard_normal_like(h.new_zeros(shape)), None
+        x = torch.cat([h, tile_action(action, h.shape[-2], h.shape[-1])], dim=1)
+        if state is None:
+            state = self.prior_cell.initial_state(x)
+        out, state = self.prior_cell(x, state)
+        mean, raw_std = self.prior_out(out).chunk(2, dim=1)
+        return Gaussian(mean, nn.functional.softplus(raw_std) + 1e-4), state
+
+
+class GHVAEModule(nn.Module):
+    def __init__(self, in_channels: int, spec: ModuleSpec, config: ModelConfig, is_bottom: bool) -> None:
+        super().__init__()
+        self.encoder: Encoder | None = Encoder(in_channels, spec, config.groups)
+        self.decoder = Decoder(in_channels, spec, config.groups, is_bottom)
+        self.latent: LatentHead | None = LatentHead(
+            spec, config.action_dim, config.prior == "learned", config.posterior_std
+        )
+
+
+@dataclass(frozen=True)
+class StepOptions:
+    """Memory trade-offs of one training step (the profiler weighs them; training may use them)."""
+
+    checkpoint_frozen_decoders: bool = False  # recompute frozen decoders' activations in backward
+    checkpoint_trainable: bool = False  # activation checkpointing of every trainable sub-network
+    frozen_dtype: torch.dtype | None = None  # hold the frozen modules in e.g. bfloat16 (GHVAE.cast_frozen)
+
+
+@dataclass
+class LossOutput:
+    loss: torch.Tensor  # scalar: mean over the batch of sum over horizon steps of (recon + beta KL)
+    recon: torch.Tensor  # scalar: mean per-step reconstruction term
+    kl: torch.Tensor  # scalar: mean per-step KL (nats, summed over latent dims)
+    mse: torch.Tensor  # scalar: mean per-pixel squared error of the reconstructions
+
+
+class GHVAE(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        channels = [3] + [spec.channels for spec in config.modules]
+        self.stack = nn.ModuleList(
+            GHVAEModule(channels[k], spec, config, is_bottom=(k == 0))
+            for k, spec in enumerate(config.modules)
+        )
+        self.actions = ActionNormalization(config.action_dim)
+        self.frozen = 0  # modules 1..frozen are frozen (greedy stage frozen+1)
+
+    @property
+    def num_modules(self) -> int:
+        return len(self.stack)
+
+    # -- training modes -------------------------------------------------------------------------
+    def set_greedy_stage(self, k: int) -> list[nn.Parameter]:
+        """Stage k: modules 1..k-1 frozen (no grad, eval mode); returns module k's parameters only."""
+        if not 1 <= k <= self.num_modules:
+            raise ValueError(f"stage {k} outside 1..{self.num_modules}")
+        self.frozen = k - 1
+        for j, module in enumerate(self.stack, start=1):
+            module.requires_grad_(j == k)
+            module.train(j == k)
+        return [p for p in self.stack[k - 1].parameters()]
+
+    def set_end_to_end(self) -> list[nn.Parameter]:
+        """All modules trainable; only the top latent head is used, so lower heads stay out of the optimizer."""
+        self.frozen = 0
+        self.train()
+        params = []
+        for j, module in enumerate(self.stack, start=1):
+            module.requires_grad_(True)
+            if j < self.num_modules and module.latent is not None:
+                module.latent.requires_grad_(False)
+            params += [p for p in module.parameters() if p.requires_grad]
+        return params
+
+    def drop_unused(self, cached_levels: int = 0) -> None:
+        """Free what the current stage never runs: lower latent heads, and encoders whose features are cached."""
+        for j, module in enumerate(self.stack, start=1):
+            if j < self.num_modules:
+                module.latent = None
+            if j <= cached_levels:
+                module.encoder = None
+
+    def cast_frozen(self, dtype: torch.dtype) -> None:
+        """Hold the frozen modules in `dtype` (bfloat16 halves their bytes; they take no gradient steps)."""
+        for module in self.stack[: self.frozen]:
+            module.to(dtype)
+
+    # -- the hierarchy ----------------------------------------------------------------------------
+    def encode(
+        self, frames: torch.Tensor, levels: int, features: list[torch.Tensor] | None = None
+    ) -> list[torch.Tensor]:
+        """Frames [N, 3, H, W] -> [h^1, ..., h^levels]; levels given in `features` are taken as they are."""
+        hs = [f.float() for f in (features or [])]
+        h = hs[-1] if hs else frames
+        for j in range(len(hs), levels):
+            encoder = self.stack[j].encoder
+            if encoder is None:
+                raise RuntimeError(
+                    f"encoder {j + 1} was dropped (its features are cached) but its features were not given"
+                )
+            if j < self.frozen:
+                with torch.no_grad():
+                    h = self._frozen_call(encoder, h)
+            else:
+                h = encoder(h)
+            hs.append(h)
+        return hs
+
+    def decode(
+        self, skips: list[torch.Tensor], z: torch.Tensor, top: int, options: StepOptions = StepOptions()
+    ) -> torch.Tensor:
+        """z^top_{t+1} and the skips h^1_t..h^top_t -> the predicted frame x_{t+1}, through every decoder below."""
+        signal = self._run(self.stack[top - 1].latent.project, top, options, z)
+        for j in range(top, 0, -1):
+            signal = self._run(self.stack[j - 1].decoder, j, options, skips[j - 1], signal)
+        return signal
+
+    def _run(self, net: nn.Module, level: int, options: StepOptions, *inputs: torch.Tensor) -> torch.Tensor:
+        frozen = level <= self.frozen
+        if frozen and options.checkpoint_frozen_decoders or not frozen and options.checkpoint_trainable:
+            return checkpoint(
+                self._frozen_call if frozen else net,
+                *((net,) if frozen else ()),
+                *inputs,
+                use_reentrant=False,
+            )
+        return self._frozen_call(net, *inputs) if frozen else net(*inputs)
+
+    def _frozen_call(self, net: nn.Module, *inputs: torch.Tensor) -> torch.Tensor:
+        dtype = next(net.parameters()).dtype
+        return net(*(x.to(dtype) for x in inputs)).float()
+
+    # -- training objective -----------------------------------------------------------------------
+    def loss(
+        self,
+        frames: torch.Tensor,
+        actions: torch.Tensor | None,
+        context: int,
+        features: list[torch.Tensor] | None = None,
+        options: StepOptions = StepOptions(),
+    ) -> LossOutput:
+        """Per-step ELBO summed over the horizon, with teacher forcing over context + horizon.
+
+        frames [B, L, 3, H, W] in [0, 1]; actions [B, L-1, A] raw (a_t moves x_t to x_{t+1});
+        features: cached h^1..h^m (m < K) of every frame, [B, L, C_j, H_j, W_j], instead of running
+        those frozen encoders. Steps t+1 = context..L-1 are scored; the prior runs from t = 0.
+        """
+        top = self.num_modules
+        batch, length = frames.shape[:2]
+        flat = frames.flatten(0, 1)
+        flat_features = [f.flatten(0, 1) for f in features] if features else None
+        hs = [h.unflatten(0, (batch, length)) for h in self.encode(flat, top, flat_features)]
+        actions = self.actions(actions, batch, length - 1)
+        head = self.stack[top - 1].latent
+
+        priors, state = [], None
+        for t in range(length - 1):
+            prior, state = head.prior_step(hs[-1][:, t], actions[:, t], state)
+            if t >= context - 1:
+                priors.append(prior)
+        horizon = len(priors)
+        prior = Gaussian(
+            torch.stack([p.mean for p in priors], 1).flatten(0, 1),
+            torch.stack([p.std for p in priors], 1).flatten(0, 1),
+        )
+        posterior = head.posterior_of(hs[-1][:, context:].flatten(0, 1))
+        z = posterior.sample()
+        skips = [h[:, context - 1 : -1].flatten(0, 1) for h in hs]
+        prediction = self.decode(skips, z, top, options)
+        target = frames[:, context:].flatten(0, 1)
+
+        recon = reconstruction_nll(prediction, target, self.config.likelihood)
+        kl = posterior.kl(prior)
+        per_sample = (recon + self.config.beta * kl).view(batch, horizon).sum(1)
+        mse = (prediction.detach() - target).square().mean()
+        return LossOutput(per_sample.mean(), recon.mean().detach(), kl.mean().detach(), mse)
+
+    # -- prediction (metrics and planning) ----------------------------------------------------------
+    @torch.no_grad()
+    def predict(
+        self,
+        context: torch.Tensor,
+        actions: torch.Tensor | None,
+        num_samples: int = 1,
+        *,
+        horizon: int | None = None,
+        context_actions: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """context [B, C, 3, H, W] in [0, 1], actions [B, T, A] raw -> samples [B, S, T, 3, H, W].
+
+        Autoregressive in pixel space: each predicted frame is re-encoded as the next input. The prior's
+        state is warmed up over the context with `context_actions` [B, C-1, A] (zeros: the robot held still).
+        """
+        batch, num_context = context.shape[:2]
+        steps = actions.shape[1] if actions is not None else horizon
+        if steps is None:
+            raise ValueError("an action-free predict needs `horizon`")
+        top = self.num_modules
+        head = self.stack[top - 1].latent
+        repeat = lambda x: x.repeat_interleave(num_samples, dim=0)  # noqa: E731
+        frames = repeat(context.float())
+        all_actions = repeat(
+            torch.cat(
+                [self.actions(context_actions, batch, num_context - 1), self.actions(actions, batch, steps)],
+                1,
+            )
+        )
+
+        state = None
+        for t in range(num_context - 1):
+            h_top = self.encode(frames[:, t], top)[-1]
+            _, state = head.prior_step(h_top, all_actions[:, t], state)
+        frame = frames[:, -1]
+        outputs = []
+        for t in range(steps):
+            hs = self.encode(frame, top)
+            prior, state = head.prior_step(hs[-1], all_actions[:, num_context - 1 + t], state)
+            frame = self.decode(hs, prior.sample(generator), top)
+            outputs.append(frame)
+        return torch.stack(outputs, 1).unflatten(0, (batch, num_samples))

@@ -1,0 +1,1 @@
+"""Model presets as YAML data (see ghvae.config.load_model_config)."""

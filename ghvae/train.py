@@ -1,0 +1,432 @@
+"""Training one stage: greedy stage k (modules 1..k-1 frozen), or end-to-end (fine-tuning or from scratch).
+
+An explicit loop driven by a `StageConfig`. Every step's batch and noise are a function of (seed, step,
+rank), so a stage resumed from an in-stage checkpoint (weights of the trained parts, optimizer, step)
+ends exactly where an uninterrupted one does. `stage_step` is the one training step, shared with the
+memory profiler.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ghvae.build import build_model, model_parts
+from ghvae.checkpoint import load_optimizer, load_weights, read_manifest, save_checkpoint
+from ghvae.config import ModelConfig
+from ghvae.distributed import (
+    World,
+    all_true,
+    average_gradients,
+    broadcast_parameters,
+    init_world,
+    replicas_identical,
+    shutdown,
+)
+from ghvae.errors import GhvaeError, NonFiniteLossError
+from ghvae.fileio import atomic_write_json
+from ghvae.memory import peak_memory
+from ghvae.model import GHVAE, StepOptions
+from ghvae.progress import StepProgress
+from ghvae.sources import open_dataset
+
+MODES = ("greedy", "e2e")
+
+
+class StageCancelled(GhvaeError):
+    """SIGTERM/SIGINT arrived; the stage saved a checkpoint and stopped, to be resumed later."""
+
+
+@dataclass
+class StageConfig:
+    output: str  # the stage's directory: checkpoints/, model/, metrics.jsonl, result.json
+    model: dict[str, Any]  # a ModelConfig as a mapping (the full K of this stage)
+    data: dict[str, Any]  # see ghvae.sources.open_dataset
+    mode: str = "greedy"  # "greedy": train module K, modules below frozen; "e2e": all modules
+    init: str | None = None  # checkpoint to start from (stage k-1's model, or greedy weights to fine-tune)
+    feature_cache: str | None = None  # cached features of the frozen encoders (greedy stage k > 1)
+    steps: int = 100
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    seed: int = 0
+    checkpoint_every: int = 50
+    keep_checkpoints: int = 2
+    log_every: int = 10
+    val_batches: int = 4
+    device: str = "auto"
+    options: dict[str, Any] = field(default_factory=dict)  # StepOptions fields
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> StageConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise GhvaeError(f"stage config: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        missing = {"output", "model", "data"} - set(data)
+        if missing:
+            raise GhvaeError(f"stage config: missing field(s) {sorted(missing)}")
+        config = cls(**data)
+        if config.mode not in MODES:
+            raise GhvaeError(f"stage config: mode must be one of {MODES}, got {config.mode!r}")
+        return config
+
+    @classmethod
+    def from_file(cls, path: Path) -> StageConfig:
+        import yaml
+
+        try:
+            data = yaml.safe_load(Path(path).read_text())
+        except yaml.YAMLError as error:
+            raise GhvaeError(f"{path}: not valid YAML/JSON: {error}") from None
+        if not isinstance(data, dict):
+            raise GhvaeError(f"{path}: a stage config must be a mapping")
+        return cls.from_dict(data)
+
+    def step_options(self) -> StepOptions:
+        options = dict(self.options)
+        if "frozen_dtype" in options and options["frozen_dtype"] is not None:
+            options["frozen_dtype"] = getattr(torch, options["frozen_dtype"])
+        return StepOptions(**options)
+
+
+# -- the model of a stage ---------------------------------------------------------------------------
+def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Parameter], list[str]]:
+    """Build the stage's model, freeze what the mode freezes, load `init`; returns (model, params, parts).
+
+    parts: the checkpoint parts this stage trains (written from memory); the others are copied from init.
+    """
+    model_config = ModelConfig.from_dict(config.model)
+    torch.manual_seed(config.seed)
+    model = build_model(model_config)
+    top = model.num_modules
+    cached = top - 1 if config.feature_cache else 0
+    if config.mode == "greedy":
+        if not isinstance(model, GHVAE):
+            raise GhvaeError("greedy stages need a GHVAE model; train the SVG' baseline with mode: e2e")
+        params = model.set_greedy_stage(top)
+        trained = [f"module_{top}"]
+        if top > 1 and config.init is None:
+            raise GhvaeError(f"greedy stage {top} needs `init`: the checkpoint of stage {top - 1}")
+    else:
+        if config.feature_cache:
+            raise GhvaeError("an end-to-end stage trains every encoder, so it cannot read a feature cache")
+        params = model.set_end_to_end()
+        trained = [name for name in model_parts(model) if name != "actions"]
+    if hasattr(model, "drop_unused"):
+        model.drop_unused(cached)
+    if config.init is not None:
+        init_manifest = read_manifest(Path(config.init))
+        available = {name.removesuffix(".safetensors") for name in init_manifest["files"]}
+        wanted = [name for name in model_parts(model) if name not in trained or name in available]
+        missing = [name for name in wanted if name not in available]
+        if missing:
+            raise GhvaeError(f"init checkpoint {config.init} lacks {missing}: it has {sorted(available)}")
+        load_weights(Path(config.init), model, wanted)
+    options = config.step_options()
+    if options.frozen_dtype is not None and isinstance(model, GHVAE):
+        model.cast_frozen(options.frozen_dtype)
+    return model, params, trained
+
+
+# -- one step (training and the memory profiler) ------------------------------------------------------
+def stage_step(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    params: list[nn.Parameter],
+    batch: dict[str, Any],
+    *,
+    context: int,
+    options: StepOptions = StepOptions(),
+    grad_clip: float | None = 1.0,
+    world: World = World(),
+    autocast_dtype: torch.dtype | None = None,
+) -> dict[str, float]:
+    """Forward, ELBO, backward, gradient average across ranks, clip, optimizer step."""
+    frames = batch["frames"].to(world.device).float() / 255.0
+    actions = batch["actions"].to(world.device)
+    features = [f.to(world.device) for f in batch["features"]] if batch.get("features") else None
+    with torch.autocast(
+        world.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None
+    ):
+        out = model.loss(frames, actions, context, features, options)
+    if not all_true(bool(torch.isfinite(out.loss)), world):
+        raise NonFiniteLossError(f"loss is {out.loss.item()} (NaN or infinite)")
+    optimizer.zero_grad(set_to_none=True)
+    out.loss.backward()
+    average_gradients(params, world)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip) if grad_clip else torch.tensor(0.0)
+    optimizer.step()
+    return {
+        "loss": out.loss.item(),
+        "recon": out.recon.item(),
+        "kl": out.kl.item(),
+        "mse": out.mse.item(),
+        "grad_norm": float(grad_norm),
+    }
+
+
+# -- data -------------------------------------------------------------------------------------------
+def batch_indices(seed: int, step: int, size: int, batch: int, world: World) -> list[int]:
+    """The step's batch for this rank: a deterministic function of (seed, step), split across ranks."""
+    rng = np.random.default_rng([seed, step])
+    indices = rng.integers(0, size, batch * world.size)
+    return indices[world.rank * batch : (world.rank + 1) * batch].tolist()
+
+
+def collate(dataset: Any, indices: list[int], cache: Any = None) -> dict[str, Any]:
+    items = [dataset[i] for i in indices]
+    batch = {key: torch.stack([item[key] for item in items]) for key in items[0]}
+    if cache is not None:
+        batch["features"] = cache.gather(batch["frame_index"])
+    return batch
+
+
+@torch.no_grad()
+def evaluate(
+    model: nn.Module,
+    dataset: Any,
+    *,
+    context: int,
+    batches: int,
+    batch_size: int,
+    seed: int,
+    device: torch.device,
+    cache: Any = None,
+) -> dict[str, float]:
+    """Mean ELBO terms over fixed validation windows (the same windows for every stage and run)."""
+    if len(dataset) == 0:
+        return {}
+    modes = {m: m.training for m in model.modules()}
+    model.eval()
+    rng = np.random.default_rng([seed, 10**9])
+    indices = rng.permutation(len(dataset))[: batches * batch_size].tolist()
+    totals: dict[str, float] = {}
+    count = 0
+    torch.manual_seed(seed + 10**9)
+    for start in range(0, len(indices), batch_size):
+        batch = collate(dataset, indices[start : start + batch_size], cache)
+        frames = batch["frames"].to(device).float() / 255.0
+        features = [f.to(device) for f in batch["features"]] if batch.get("features") else None
+        out = model.loss(frames, batch["actions"].to(device), context, features)
+        n = len(frames)
+        for key in ("loss", "recon", "kl", "mse"):
+            totals[key] = totals.get(key, 0.0) + getattr(out, key).item() * n
+        count += n
+    for m, training in modes.items():
+        m.train(training)
+    metrics = {f"val_{key}": value / count for key, value in totals.items()}
+    metrics["val_psnr"] = 10 * math.log10(1.0 / max(metrics["val_mse"], 1e-10))
+    return metrics
+
+
+# -- checkpoints inside the stage ---------------------------------------------------------------------
+def latest_step_checkpoint(output: Path) -> Path | None:
+    directory = output / "checkpoints"
+    if not directory.is_dir():
+        return None
+    steps = sorted(
+        p for p in directory.iterdir() if p.name.startswith("step-") and (p / "manifest.json").is_file()
+    )
+    return steps[-1] if steps else None
+
+
+def _prune(output: Path, keep: int) -> None:
+    steps = sorted(p for p in (output / "checkpoints").iterdir() if p.name.startswith("step-"))
+    for old in steps[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+class _StopFlag:
+    """SIGTERM/SIGINT ask the loop to checkpoint and stop at the next step boundary."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._previous[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+# -- the stage --------------------------------------------------------------------------------------
+def train_stage(config: StageConfig) -> dict[str, Any]:
+    """Train one stage to `config.steps`, resuming from its own latest checkpoint if there is one.
+
+    Writes output/model (the stage's checkpoint), output/result.json and output/metrics.jsonl.
+    A finished stage (result.json present) is returned as it is, never silently redone.
+    """
+    output = Path(config.output)
+    result_path = output / "result.json"
+    if result_path.is_file():
+        return json.loads(result_path.read_text())
+    world = init_world(config.device)
+    try:
+        return _train(config, output, world)
+    finally:
+        shutdown(world)
+
+
+def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
+    output.mkdir(parents=True, exist_ok=True)
+    model, params, trained = prepare_stage_model(config)
+    context = int(config.data.get("context", 2))
+    train_data = open_dataset(config.data, "train")
+    val_data = open_dataset(config.data, "val")
+    if len(train_data) == 0:
+        raise GhvaeError(f"the training split of {config.data} has no windows")
+    cache = None
+    if config.feature_cache:
+        from ghvae.features import FeatureCache
+
+        cache = FeatureCache.open(Path(config.feature_cache), expect_levels=model.num_modules - 1)
+        cache.check_matches(train_data)
+    if config.init is None:
+        stats = train_data.action_stats()
+        if model.config.action_dim:
+            model.actions.set_stats(stats["mean"], stats["std"])
+    model.to(world.device)
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    start_step = 0
+    resumed_from = latest_step_checkpoint(output)
+    if resumed_from is not None:
+        load_weights(resumed_from, model, trained)
+        load_optimizer(resumed_from, optimizer)
+        start_step = read_manifest(resumed_from)["info"]["step"]
+        _truncate_metrics(output / "metrics.jsonl", start_step)
+    broadcast_parameters(params, world)
+    options = config.step_options()
+    autocast = torch.bfloat16 if world.device.type == "cuda" else None
+    info = {"mode": config.mode, "stage": model.num_modules, "seed": config.seed}
+    stop = _StopFlag()
+    progress = StepProgress(
+        config.steps, start_step, f"{config.mode} stage {model.num_modules}", enabled=world.is_main
+    )
+    metrics: dict[str, float] = {}
+    started = time.time()
+    try:
+        for step in range(start_step, config.steps):
+            torch.manual_seed(
+                int(np.random.SeedSequence([config.seed, step, world.rank]).generate_state(1)[0])
+            )
+            batch = collate(
+                train_data, batch_indices(config.seed, step, len(train_data), config.batch_size, world), cache
+            )
+            try:
+                metrics = stage_step(
+                    model,
+                    optimizer,
+                    params,
+                    batch,
+                    context=context,
+                    options=options,
+                    grad_clip=config.grad_clip,
+                    world=world,
+                    autocast_dtype=autocast,
+                )
+            except NonFiniteLossError as error:
+                last = latest_step_checkpoint(output)
+                raise NonFiniteLossError(
+                    f"{error} at step {step + 1}; last good checkpoint: {last or 'none (no checkpoint yet)'}"
+                ) from None
+            done = step + 1
+            progress.update(done, metrics)
+            if world.is_main and (done % config.log_every == 0 or done == config.steps):
+                _log(
+                    output / "metrics.jsonl",
+                    {"step": done, **metrics, **peak_memory(world.device), "time": time.time() - started},
+                )
+            stopping = not all_true(not stop.requested, world)
+            if world.is_main and (done % config.checkpoint_every == 0 or stopping) and done < config.steps:
+                save_checkpoint(
+                    output / "checkpoints" / f"step-{done:08d}",
+                    model,
+                    {**info, "step": done},
+                    parts=trained,
+                    optimizer=optimizer,
+                )
+                _prune(output, config.keep_checkpoints)
+            if stopping and done < config.steps:
+                raise StageCancelled(f"stopped at step {done} on request; resume continues from there")
+    finally:
+        stop.restore()
+        progress.close()
+    val = evaluate(
+        model,
+        val_data,
+        context=context,
+        batches=config.val_batches,
+        batch_size=config.batch_size,
+        seed=config.seed,
+        device=world.device,
+        cache=cache,
+    )
+    result = {
+        **info,
+        "steps": config.steps,
+        "resumed_from_step": start_step,
+        "train": metrics,
+        **val,
+        **peak_memory(world.device),
+        "world_size": world.size,
+        "replicas_identical": replicas_identical(params, world),
+        "seconds": time.time() - started,
+        "model": str(output / "model"),
+    }
+    if world.is_main:
+        copy_from = {
+            name: Path(config.init) for name in model_parts(model) if name not in trained and config.init
+        }
+        final = output / "model"
+        if final.exists():  # a previous attempt died between writing the model and the result
+            shutil.rmtree(final)
+        save_checkpoint(final, model, {**info, "step": config.steps, **val}, copy_from=copy_from)
+        atomic_write_json(output / "result.json", result)
+        shutil.rmtree(output / "checkpoints", ignore_errors=True)  # the resume points are spent
+    return result
+
+
+def _log(path: Path, record: dict[str, Any]) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """On resume, drop records past the checkpoint so the log reads as one uninterrupted run."""
+    if not path.is_file():
+        return
+    from ghvae.fileio import atomic_write_text
+
+    kept = [
+        line for line in path.read_text().splitlines() if line and json.loads(line).get("step", 0) <= step
+    ]
+    atomic_write_text(path, "".join(line + "\n" for line in kept))
+
+
+def main_stage_process(config_path: Path) -> int:
+    """What a stage process runs: read the job, train, report. Exit codes: 0 done, 3 cancelled, 2 error."""
+    try:
+        result = train_stage(StageConfig.from_file(config_path))
+    except StageCancelled as error:
+        print(f"stage cancelled: {error}", file=sys.stderr)
+        return 3
+    print(json.dumps({"result": result}))
+    return 0
