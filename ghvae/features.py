@@ -100,11 +100,17 @@ class FeatureCache:
             arrays.append(array)
         return cls(path, manifest, arrays)
 
-    def check_matches(self, dataset: Any) -> None:
+    def check_valid_for(self, checkpoint: Path, dataset: Any) -> None:
+        """Refuse a cache made from other encoder weights or another dataset than this stage uses."""
         if self.manifest["dataset_fingerprint"] != dataset.fingerprint:
             raise FeatureCacheError(
                 f"{self.path} was computed for dataset {self.manifest['dataset_fingerprint']}, "
                 f"this stage reads {dataset.fingerprint}; rebuild the cache for this dataset"
+            )
+        if self.manifest["encoder_fingerprint"] != encoder_fingerprint(checkpoint, self.levels):
+            raise FeatureCacheError(
+                f"{self.path} was computed with other weights of encoders 1..{self.levels} than {checkpoint} holds; "
+                "rebuild the cache"
             )
 
     def gather(self, frame_index: torch.Tensor) -> list[torch.Tensor]:
@@ -116,7 +122,8 @@ class FeatureCache:
             values = torch.from_numpy(np.ascontiguousarray(array[flat]))
             if torch_dtype is torch.bfloat16:
                 values = values.view(torch.bfloat16)
-            out.append(values.float().view(*frame_index.shape, *array.shape[1:]))
+            # A copy into torch's own (aligned) memory: convolutions on numpy-allocated buffers ran 20x slower.
+            out.append(values.to(torch.float32, copy=True).view(*frame_index.shape, *array.shape[1:]))
         return out
 
 

@@ -104,10 +104,11 @@ class StageConfig:
 
 
 # -- the model of a stage ---------------------------------------------------------------------------
-def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Parameter], list[str]]:
-    """Build the stage's model, freeze what the mode freezes, load `init`; returns (model, params, parts).
+def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Parameter], list[str], list[str]]:
+    """Build the stage's model, freeze what the mode freezes, load `init`.
 
-    parts: the checkpoint parts this stage trains (written from memory); the others are copied from init.
+    Returns (model, trainable params, the checkpoint parts this stage trains — the others are copied from
+    init — and the names of the tensors read from init).
     """
     model_config = ModelConfig.from_dict(config.model)
     torch.manual_seed(config.seed)
@@ -128,6 +129,7 @@ def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Paramet
         trained = [name for name in model_parts(model) if name != "actions"]
     if hasattr(model, "drop_unused"):
         model.drop_unused(cached)
+    loaded: list[str] = []
     if config.init is not None:
         init_manifest = read_manifest(Path(config.init))
         available = {name.removesuffix(".safetensors") for name in init_manifest["files"]}
@@ -135,11 +137,11 @@ def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Paramet
         missing = [name for name in wanted if name not in available]
         if missing:
             raise GhvaeError(f"init checkpoint {config.init} lacks {missing}: it has {sorted(available)}")
-        load_weights(Path(config.init), model, wanted)
+        loaded = load_weights(Path(config.init), model, wanted)
     options = config.step_options()
     if options.frozen_dtype is not None and isinstance(model, GHVAE):
         model.cast_frozen(options.frozen_dtype)
-    return model, params, trained
+    return model, params, trained, loaded
 
 
 # -- one step (training and the memory profiler) ------------------------------------------------------
@@ -287,7 +289,7 @@ def train_stage(config: StageConfig) -> dict[str, Any]:
 
 def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
     output.mkdir(parents=True, exist_ok=True)
-    model, params, trained = prepare_stage_model(config)
+    model, params, trained, loaded = prepare_stage_model(config)
     context = int(config.data.get("context", 2))
     train_data = open_dataset(config.data, "train")
     val_data = open_dataset(config.data, "val")
@@ -298,7 +300,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         from ghvae.features import FeatureCache
 
         cache = FeatureCache.open(Path(config.feature_cache), expect_levels=model.num_modules - 1)
-        cache.check_matches(train_data)
+        cache.check_valid_for(Path(config.init), train_data)
     if config.init is None:
         stats = train_data.action_stats()
         if model.config.action_dim:
@@ -387,6 +389,8 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         **val,
         **peak_memory(world.device),
         "world_size": world.size,
+        "encoders_loaded": sorted({name.split("/")[0] for name in loaded if "/encoder." in name}),
+        "feature_cache": config.feature_cache,
         "replicas_identical": replicas_identical(params, world),
         "seconds": time.time() - started,
         "model": str(output / "model"),

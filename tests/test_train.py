@@ -28,14 +28,18 @@ def stage(tmp: Path, name: str, k: int, data: dict, **fields) -> StageConfig:
     fields.setdefault("steps", 20)
     fields.setdefault("batch_size", 4)
     fields.setdefault("lr", 3e-3)
-    return StageConfig(output=str(tmp / name), model=load_model_config("tiny", num_modules=k).to_dict(), data=data, **fields)
+    return StageConfig(
+        output=str(tmp / name), model=load_model_config("tiny", num_modules=k).to_dict(), data=data, **fields
+    )
 
 
 def metrics(path: Path) -> list[dict]:
     return [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_two_greedy_stages_learn_and_keep_module_one_bit_identical(tmp_path: Path, synthetic_data: dict) -> None:
+def test_two_greedy_stages_learn_and_keep_module_one_bit_identical(
+    tmp_path: Path, synthetic_data: dict
+) -> None:
     first = train_stage(stage(tmp_path, "s1", 1, synthetic_data, steps=80, log_every=5))
     losses = [m["loss"] for m in metrics(tmp_path / "s1")]
     assert sum(losses[-3:]) / 3 < 0.5 * sum(losses[:3]) / 3, losses
@@ -55,7 +59,9 @@ def test_two_greedy_stages_learn_and_keep_module_one_bit_identical(tmp_path: Pat
 
 def test_the_stage_optimizer_holds_module_k_only(tmp_path: Path, synthetic_data: dict) -> None:
     first = train_stage(stage(tmp_path, "s1", 1, synthetic_data, steps=2))
-    model, params, trained = prepare_stage_model(stage(tmp_path, "s2", 2, synthetic_data, init=first["model"]))
+    model, params, trained, _ = prepare_stage_model(
+        stage(tmp_path, "s2", 2, synthetic_data, init=first["model"])
+    )
     assert trained == ["module_2"]
     assert {id(p) for p in params} == {id(p) for p in model.stack[1].parameters()}
     assert all(not p.requires_grad for p in model.stack[0].parameters())
@@ -71,10 +77,12 @@ def test_end_to_end_fine_tuning_starts_from_the_greedy_weights(tmp_path: Path, s
     s1 = train_stage(stage(tmp_path, "s1", 1, synthetic_data, steps=10))
     s2 = train_stage(stage(tmp_path, "s2", 2, synthetic_data, init=s1["model"], steps=10))
     config = stage(tmp_path, "ft", 2, synthetic_data, init=s2["model"], mode="e2e", steps=0)
-    model, params, _ = prepare_stage_model(config)
+    model, params, _, _ = prepare_stage_model(config)
     assert {id(p) for p in params} >= {id(p) for p in model.stack[0].parameters()}
     reference = load_file(tmp_path / "s2/model/module_1.safetensors")
-    torch.testing.assert_close(model.stack[0].encoder.net[0].weight.detach(), reference["encoder.net.0.weight"])
+    torch.testing.assert_close(
+        model.stack[0].encoder.net[0].weight.detach(), reference["encoder.net.0.weight"]
+    )
     tuned = train_stage(stage(tmp_path, "ft", 2, synthetic_data, init=s2["model"], mode="e2e", steps=10))
     changed = load_file(Path(tuned["model"]) / "module_1.safetensors")["encoder.net.0.weight"]
     assert not torch.equal(changed, reference["encoder.net.0.weight"])
@@ -91,8 +99,14 @@ def run_stage_process(config: StageConfig, tmp: Path) -> subprocess.Popen:
     path = tmp / f"{Path(config.output).name}.yaml"
     path.write_text(yaml.safe_dump(config.__dict__))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "ghvae_cli.main", "train-stage", "--config", str(path)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "ghvae_cli.main", "train-stage", "--config", str(path)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def wait_for(path: Path, process: subprocess.Popen, timeout: float = 120) -> None:
@@ -160,8 +174,14 @@ def test_ddp_two_processes_keep_identical_replicas(tmp_path: Path, synthetic_dat
     path.write_text(yaml.safe_dump(config.__dict__))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
-    done = subprocess.run([*torchrun, "-m", "ghvae_cli.main", "train-stage", "--config", str(path)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=240)
+    done = subprocess.run(
+        [*torchrun, "-m", "ghvae_cli.main", "train-stage", "--config", str(path)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads((tmp_path / "ddp/result.json").read_text())
     assert result["world_size"] == 2 and result["replicas_identical"] is True

@@ -1,0 +1,166 @@
+"""Where job processes run: `local` (a subprocess each) or `ray` (a Ray task each, on a cluster).
+
+Both run the same command line for a job; a stage with several processes runs under torchrun.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+
+def job_argv(kind: str, job_file: Path, processes: int = 1) -> list[str]:
+    """The worker command for a job: `ghvae run-job`, under torchrun when a stage has several processes."""
+    worker = ["-m", "ghvae_cli.main", "run-job", "--job", str(job_file)]
+    if processes > 1 and kind in ("train", "finetune"):
+        return [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            str(processes),
+            *worker,
+        ]
+    return [sys.executable, *worker]
+
+
+def job_env(cpus: float) -> dict[str, str]:
+    """The job's environment: its CPU share as its thread count (oversubscribed oneDNN threads crawl)."""
+    env = dict(os.environ)
+    env["OMP_NUM_THREADS"] = str(max(1, int(cpus)))
+    env.setdefault("HF_HUB_OFFLINE", "1")
+    env.setdefault("MUJOCO_GL", "egl")
+    env["PYTHONUNBUFFERED"] = "1"
+    repo = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = repo + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+class Handle(Protocol):
+    pid: int | None
+
+    def poll(self) -> int | None: ...
+    def terminate(self) -> None: ...
+
+
+class Backend(Protocol):
+    name: str
+
+    def launch(self, argv: list[str], log_path: Path, cpus: float, gpus: float) -> Handle: ...
+    def close(self) -> None: ...
+
+
+@dataclass
+class LocalHandle:
+    process: subprocess.Popen
+    log: Any
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def poll(self) -> int | None:
+        code = self.process.poll()
+        if code is not None and not self.log.closed:
+            self.log.close()
+        return code
+
+    def terminate(self) -> None:
+        """SIGTERM the job's process group: a stage checkpoints and exits 3."""
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.process.pid, signal.SIGTERM)
+
+
+class LocalBackend:
+    name = "local"
+
+    def launch(self, argv: list[str], log_path: Path, cpus: float, gpus: float) -> LocalHandle:
+        log = open(log_path, "a")  # noqa: SIM115 (closed when the process is reaped)
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
+        log.flush()
+        process = subprocess.Popen(
+            argv, stdout=log, stderr=subprocess.STDOUT, env=job_env(cpus), start_new_session=True
+        )
+        return LocalHandle(process, log)
+
+    def close(self) -> None:
+        pass
+
+
+def _run_on_node(argv: list[str], log_path: str, env: dict[str, str]) -> int:
+    """Runs inside a Ray task: the job's process on that node, its log on the shared runs directory."""
+    with open(log_path, "a") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} [ray] {' '.join(argv)}\n")
+        log.flush()
+        process = subprocess.Popen(
+            argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        try:
+            return process.wait()
+        except KeyboardInterrupt:  # ray.cancel: let the stage checkpoint and stop
+            os.killpg(process.pid, signal.SIGTERM)
+            return process.wait()
+
+
+@dataclass
+class RayHandle:
+    ref: Any
+    pid: int | None = None
+    _code: int | None = None
+
+    def poll(self) -> int | None:
+        import ray
+
+        if self._code is None:
+            ready, _ = ray.wait([self.ref], timeout=0)
+            if ready:
+                try:
+                    self._code = int(ray.get(self.ref))
+                except ray.exceptions.TaskCancelledError:
+                    self._code = 3
+                except ray.exceptions.RayError as error:
+                    print(f"ray task failed: {error}", file=sys.stderr)
+                    self._code = 1
+        return self._code
+
+    def terminate(self) -> None:
+        import ray
+
+        ray.cancel(self.ref, force=False)
+
+
+class RayBackend:
+    """Jobs as Ray tasks with the plan's CPU/GPU needs. The runs directory must be shared storage."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None) -> None:
+        import ray
+
+        if address is None:
+            from ghvae.errors import GhvaeError
+
+            raise GhvaeError("the ray backend needs --address (e.g. 127.0.0.1:6379) of a running Ray cluster")
+        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+        self._remote = ray.remote(_run_on_node)
+
+    def launch(self, argv: list[str], log_path: Path, cpus: float, gpus: float) -> RayHandle:
+        options = {"num_cpus": cpus, "num_gpus": gpus, "max_retries": 0}
+        return RayHandle(self._remote.options(**options).remote(argv, str(log_path), job_env(cpus)))
+
+    def close(self) -> None:
+        import ray
+
+        ray.shutdown()
+
+
+def make_backend(name: str, address: str | None) -> Backend:
+    return RayBackend(address) if name == "ray" else LocalBackend()

@@ -1,0 +1,165 @@
+"""A plan member expands into jobs with dependencies:
+
+(collect) -> prepare data (decode frames) -> train module 1 -> cache features of encoder 1 -> train
+module 2 -> cache features of encoders 1..2 -> ... -> train module K -> (end-to-end fine-tune) ->
+(evaluations). Each job is one process. A job's key hashes its spec and its dependencies' keys, so two
+runs that share a prefix of stages share those jobs' work (and their output directories).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from orchestrator.plan import CollectSpec, Plan, model_config
+
+
+@dataclass
+class Job:
+    id: str  # unique within a run, e.g. "train-2"
+    kind: str  # collect | prepare | train | cache | finetune | eval-video | eval-plan
+    spec: dict[str, Any]  # what the worker needs; {"$output": job_id} is resolved at launch
+    deps: list[str] = field(default_factory=list)
+    module: int | None = None
+    processes: int = 1
+    key: str = ""
+
+    def compute_key(self, dep_keys: list[str]) -> None:
+        material = json.dumps(
+            {"kind": self.kind, "spec": self.spec, "deps": dep_keys}, sort_keys=True, default=str
+        )
+        self.key = f"{self.kind}-{hashlib.sha256(material.encode()).hexdigest()[:16]}"
+
+
+def data_spec(plan: Plan) -> dict[str, Any]:
+    d = plan.dataset
+    common = {"context": d.context, "horizon": d.horizon, "resolution": d.resolution}
+    if d.synthetic is not None:
+        return {"kind": "synthetic", **d.synthetic.model_dump(), **common}
+    source = d.root if d.root is not None else d.repo_id
+    spec = {
+        "kind": "lerobot",
+        "source": str(source),
+        "image_key": d.image_key,
+        "action_key": d.action_key,
+        **common,
+    }
+    spec.update({"stride": d.stride, "val_fraction": d.val_fraction, "split_seed": plan.seed})
+    return spec
+
+
+def collect_spec(spec: CollectSpec, out: str) -> dict[str, Any]:
+    return {**spec.model_dump(), "out": out}
+
+
+def expand(plan: Plan) -> list[Job]:
+    jobs: list[Job] = []
+    data = data_spec(plan)
+    model = model_config(plan)
+    start: list[str] = []
+    if plan.dataset.collect is not None:
+        jobs.append(Job("collect", "collect", collect_spec(plan.dataset.collect, str(plan.dataset.root))))
+        start = ["collect"]
+    jobs.append(Job("prepare", "prepare", {"data": data}, deps=start))
+    previous: str | None = None
+    processes = plan.resources.processes_per_stage
+    for k in range(1, plan.model.modules + 1):
+        stage = plan.stages.for_module(k)
+        cache = None
+        if k > 1 and plan.stages.feature_cache:
+            cache = f"cache-{k - 1}"
+            jobs.append(
+                Job(
+                    cache,
+                    "cache",
+                    {
+                        "checkpoint": {"$output": previous, "path": "model"},
+                        "levels": k - 1,
+                        "data": data,
+                        "dtype": plan.stages.cache_dtype,
+                    },
+                    deps=[previous],
+                    module=k - 1,
+                )
+            )
+        spec = {
+            "mode": "greedy",
+            "model": model.truncated(k).to_dict(),
+            "data": data,
+            "init": {"$output": previous, "path": "model"} if previous else None,
+            "feature_cache": {"$output": cache, "path": "features"} if cache else None,
+            "seed": plan.seed,
+            "device": plan.resources.device,
+            **stage.model_dump(),
+        }
+        deps = ["prepare"] + ([previous] if previous else []) + ([cache] if cache else [])
+        jobs.append(Job(f"train-{k}", "train", spec, deps=deps, module=k, processes=processes))
+        previous = f"train-{k}"
+    final = previous
+    if plan.finetune is not None:
+        spec = {
+            "mode": "e2e",
+            "model": model.to_dict(),
+            "data": data,
+            "init": {"$output": final, "path": "model"},
+            "feature_cache": None,
+            "seed": plan.seed,
+            "device": plan.resources.device,
+            **plan.finetune.model_dump(),
+        }
+        jobs.append(
+            Job("finetune", "finetune", spec, deps=[final], module=plan.model.modules, processes=processes)
+        )
+        final = "finetune"
+    for i, evaluation in enumerate(plan.evaluations, start=1):
+        if evaluation.kind == "video":
+            spec = {
+                "checkpoint": {"$output": final, "path": "model"},
+                "data": data,
+                "samples": evaluation.samples,
+                "windows": evaluation.windows,
+                "seed": evaluation.seed,
+            }
+            jobs.append(Job(f"eval-video-{i}", "eval-video", spec, deps=[final]))
+            continue
+        deps = [final]
+        if evaluation.collect_tasks is not None:
+            jobs.append(
+                Job(f"tasks-{i}", "collect", collect_spec(evaluation.collect_tasks, str(evaluation.tasks)))
+            )
+            deps.append(f"tasks-{i}")
+        for model_name in ["checkpoint", *evaluation.references]:
+            spec = {
+                "model": {"$output": final, "path": "model"} if model_name == "checkpoint" else model_name,
+                "env": evaluation.env,
+                "tasks": evaluation.tasks,
+                "trials": evaluation.trials,
+                "planner": evaluation.planner,
+                "seed": evaluation.seed,
+            }
+            job_deps = deps if model_name == "checkpoint" else deps[1:]
+            jobs.append(Job(f"eval-plan-{i}-{model_name}", "eval-plan", spec, deps=job_deps))
+    keys: dict[str, str] = {}
+    for job in jobs:  # dependencies always come first
+        job.compute_key([keys[d] for d in job.deps])
+        keys[job.id] = job.key
+    return jobs
+
+
+def final_job(jobs: list[Job]) -> str:
+    trained = [j.id for j in jobs if j.kind in ("train", "finetune")]
+    return trained[-1]
+
+
+def resolve(spec: Any, output_dir: dict[str, Path]) -> Any:
+    """Replace {"$output": job_id, "path": p} with the path of that job's output."""
+    if isinstance(spec, dict):
+        if "$output" in spec:
+            return str(output_dir[spec["$output"]] / spec.get("path", ""))
+        return {k: resolve(v, output_dir) for k, v in spec.items()}
+    if isinstance(spec, list):
+        return [resolve(v, output_dir) for v in spec]
+    return spec

@@ -1,0 +1,242 @@
+"""The YAML plan: loaded with `safe_load`, validated by a schema, refused with file and field path.
+
+A plan names the dataset, the model, the greedy stages, optional end-to-end fine-tuning, evaluations,
+resources and an optional sweep (a list or grid of dotted-path overrides, one run per member).
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ghvae.config import load_model_config
+from ghvae.errors import GhvaeError
+
+
+class PlanError(GhvaeError):
+    """A plan is malformed; the message names the file and the field path."""
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CollectSpec(Strict):
+    env: str = "tabletop-push"
+    episodes: int = Field(100, ge=1)
+    steps: int = Field(20, ge=2)
+    workers: int = Field(1, ge=1)
+    seed: int = 0
+    policy: Literal["explore", "goal"] = "explore"
+    env_kwargs: dict[str, Any] = Field(default_factory=dict)
+
+
+class SyntheticSpec(Strict):
+    episodes: int = Field(64, ge=2)
+    episode_length: int = Field(20, ge=2)
+    seed: int = 0
+
+
+class DatasetSpec(Strict):
+    root: str | None = None  # a local LeRobot dataset (collected there if `collect` is given)
+    repo_id: str | None = None  # or a dataset already in the local Hub cache (read offline)
+    synthetic: SyntheticSpec | None = None  # or synthetic moving shapes (tests, smoke runs)
+    collect: CollectSpec | None = None
+    image_key: str | None = None
+    action_key: str | None = "action"
+    resolution: int = Field(64, ge=8)
+    context: int = Field(2, ge=1)
+    horizon: int = Field(10, ge=1)
+    stride: int = Field(1, ge=1)
+    val_fraction: float = Field(0.1, ge=0.0, lt=1.0)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> DatasetSpec:
+        sources = [s for s in (self.root, self.repo_id, self.synthetic) if s is not None]
+        if len(sources) != 1:
+            raise ValueError("give exactly one of root, repo_id, synthetic")
+        if self.collect is not None and self.root is None:
+            raise ValueError("collect needs root: the directory to collect into")
+        window = self.context + self.horizon
+        if self.collect is not None and self.collect.steps + 1 < window:
+            raise ValueError(
+                f"context + horizon = {window} frames exceeds collected episodes of {self.collect.steps + 1} frames"
+            )
+        if self.synthetic is not None and self.synthetic.episode_length < window:
+            raise ValueError(
+                f"context + horizon = {window} exceeds synthetic episode_length {self.synthetic.episode_length}"
+            )
+        return self
+
+
+class ModelSpec(Strict):
+    preset: str = "demo"
+    modules: int = Field(3, ge=1)  # K
+    prior: Literal["learned", "uniform"] | None = None
+    action_conditioned: bool = True
+    overrides: dict[str, Any] = Field(default_factory=dict)
+
+
+class StageSpec(Strict):
+    steps: int = Field(200, ge=0)
+    batch_size: int = Field(8, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    grad_clip: float = Field(1.0, ge=0)
+    checkpoint_every: int = Field(50, ge=1)
+    log_every: int = Field(10, ge=1)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class StagesSpec(StageSpec):
+    per_module: dict[int, dict[str, Any]] = Field(default_factory=dict)  # module k -> StageSpec fields
+    feature_cache: bool = True
+    cache_dtype: Literal["float16", "bfloat16", "float32"] = "float16"
+
+    def for_module(self, k: int) -> StageSpec:
+        base = {name: getattr(self, name) for name in StageSpec.model_fields}
+        return StageSpec(**{**base, **self.per_module.get(k, {})})
+
+
+class FinetuneSpec(StageSpec):
+    steps: int = Field(100, ge=1)
+    lr: float = Field(1e-4, gt=0)
+
+
+class EvalSpec(Strict):
+    kind: Literal["video", "plan"]
+    samples: int = Field(3, ge=1)  # video: best of N samples
+    windows: int = Field(64, ge=1)  # video: held-out windows scored
+    env: str | None = None  # plan
+    tasks: str | None = None  # plan: LeRobot dataset of goal episodes
+    collect_tasks: CollectSpec | None = None  # plan: collect the goal episodes first if missing
+    trials: int = Field(10, ge=1)
+    planner: Literal["shooting", "cem"] = "shooting"
+    references: list[Literal["oracle", "random"]] = Field(default_factory=list)
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _plan_fields(self) -> EvalSpec:
+        if self.kind == "plan" and (self.env is None or self.tasks is None):
+            raise ValueError("a plan evaluation needs env and tasks")
+        return self
+
+
+class ResourcesSpec(Strict):
+    backend: Literal["local", "ray"] = "local"
+    address: str | None = None  # Ray cluster address
+    processes_per_stage: int = Field(1, ge=1)  # > 1: the stage runs under torchrun (DDP)
+    gpus_per_stage: float = Field(0, ge=0)
+    cpus_per_job: float = Field(1, gt=0)
+    max_parallel: int | None = Field(None, ge=1)  # default: the machine's cores / cpus_per_job
+    retries: int = Field(1, ge=0)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+
+class SweepSpec(Strict):
+    grid: dict[str, list[Any]] = Field(default_factory=dict)
+    members: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class Plan(Strict):
+    name: str = "run"
+    seed: int = 0
+    dataset: DatasetSpec
+    model: ModelSpec = ModelSpec()
+    stages: StagesSpec = StagesSpec()
+    finetune: FinetuneSpec | None = None
+    evaluations: list[EvalSpec] = Field(default_factory=list)
+    resources: ResourcesSpec = ResourcesSpec()
+    sweep: SweepSpec | None = None
+
+
+def _format_errors(source: str, error: ValidationError) -> str:
+    lines = [f"{source}: the plan is not valid:"]
+    for item in error.errors():
+        path = ".".join(str(part) for part in item["loc"]) or "(top level)"
+        message = item["msg"].removeprefix("Value error, ")
+        if item["type"] == "extra_forbidden":
+            message = "unknown key (check its spelling and nesting)"
+        lines.append(f"  {path}: {message}")
+    return "\n".join(lines)
+
+
+def _set_dotted(data: dict[str, Any], path: str, value: Any) -> None:
+    keys = path.split(".")
+    node = data
+    for key in keys[:-1]:
+        node = node.setdefault(key, {})
+        if not isinstance(node, dict):
+            raise PlanError(f"sweep: {path} does not name a mapping field")
+    node[keys[-1]] = value
+
+
+def sweep_members(raw: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """One (overrides, plan mapping) per member; a plan without a sweep is its own single member."""
+    sweep = raw.get("sweep") or {}
+    grid, members = sweep.get("grid") or {}, sweep.get("members") or []
+    combos = (
+        [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
+        if grid
+        else [{}]
+    )
+    overrides_list = [{**combo, **member} for combo in combos for member in (members or [{}])]
+    out = []
+    for overrides in overrides_list:
+        data = copy.deepcopy({k: v for k, v in raw.items() if k != "sweep"})
+        for path, value in overrides.items():
+            _set_dotted(data, path, value)
+        out.append((overrides, data))
+    return out
+
+
+def validate_plan_mapping(data: Any, source: str) -> Plan:
+    if not isinstance(data, dict):
+        raise PlanError(f"{source}: a plan must be a mapping at the top level, got {type(data).__name__}")
+    try:
+        plan = Plan.model_validate(data)
+    except ValidationError as error:
+        raise PlanError(_format_errors(source, error)) from None
+    try:
+        model_config(plan)
+    except GhvaeError as error:
+        raise PlanError(f"{source}: model: {error}") from None
+    return plan
+
+
+def load_plan(path: Path) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Plan]]]:
+    """The raw mapping and its validated sweep members; every member is checked before anything runs."""
+    path = Path(path)
+    if not path.is_file():
+        raise PlanError(f"{path}: no such plan file")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise PlanError(f"{path}: not valid YAML: {error}") from None
+    if not isinstance(raw, dict):
+        raise PlanError(f"{path}: a plan must be a mapping at the top level")
+    try:
+        SweepSpec.model_validate(raw.get("sweep") or {})
+    except ValidationError as error:
+        raise PlanError(_format_errors(str(path), error).replace("  ", "  sweep.", 1)) from None
+    members = []
+    for overrides, data in sweep_members(raw):
+        label = f"{path} (sweep member {overrides})" if overrides else str(path)
+        members.append((overrides, validate_plan_mapping(data, label)))
+    return raw, members
+
+
+def model_config(plan: Plan) -> Any:
+    """The plan's ModelConfig at full K (checks K against the preset and the resolution)."""
+    overrides = dict(plan.model.overrides)
+    overrides["resolution"] = plan.dataset.resolution
+    if plan.model.prior is not None:
+        overrides["prior"] = plan.model.prior
+    if not plan.model.action_conditioned:
+        overrides["action_dim"] = 0
+    return load_model_config(plan.model.preset, overrides, num_modules=plan.model.modules)

@@ -1,0 +1,406 @@
+"""Runs the jobs of one or more runs in dependency order, each job in its own process.
+
+The store is the truth: a scheduler claims a job key before launching it, so runs that share work (or
+two plans submitted at once) never run the same job twice; finished jobs are never redone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ghvae.errors import GhvaeError
+from ghvae.fileio import atomic_write_json
+from orchestrator.backends import Backend, Handle, job_argv, make_backend
+from orchestrator.jobs import Job, expand, final_job, resolve
+from orchestrator.plan import FinetuneSpec, Plan, load_plan, validate_plan_mapping
+from orchestrator.store import Store, _alive
+from orchestrator.worker import EXIT_CANCELLED, EXIT_INVALID_INPUT
+
+
+def work_dir(runs_dir: Path, key: str) -> Path:
+    return Path(runs_dir) / "work" / key
+
+
+def _job_rows(jobs: list[Job], runs_dir: Path, retries: int) -> list[dict[str, Any]]:
+    rows = []
+    for job in jobs:
+        work = work_dir(runs_dir, job.key)
+        rows.append(
+            {
+                "id": job.id,
+                "kind": job.kind,
+                "module": job.module,
+                "key": job.key,
+                "deps": job.deps,
+                "spec": job.spec,
+                "processes": job.processes,
+                "max_attempts": retries + 1,
+                "work_dir": str(work),
+                "log_path": str(work / "log.txt"),
+            }
+        )
+    return rows
+
+
+def create_runs(plan_path: Path, runs_dir: Path, backend: str | None = None) -> list[str]:
+    """Validate the whole plan (every sweep member), then record one run per member. Nothing runs yet."""
+    raw, members = load_plan(plan_path)
+    store = Store(runs_dir)
+    run_ids = []
+    for overrides, plan in members:
+        jobs = expand(plan)
+        run_id = f"{plan.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+        chosen = backend or plan.resources.backend
+        store.create_run(
+            run_id,
+            plan.name,
+            str(plan_path),
+            yaml.safe_dump(raw),
+            overrides,
+            chosen,
+            _job_rows(jobs, runs_dir, plan.resources.retries),
+        )
+        final = work_dir(runs_dir, next(j.key for j in jobs if j.id == final_job(jobs))) / "model"
+        run_dir = Path(runs_dir) / run_id
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(
+            run_dir / "run.json",
+            {
+                "id": run_id,
+                "plan": str(plan_path),
+                "overrides": overrides,
+                "final_model": str(final.resolve()),
+            },
+        )
+        run_ids.append(run_id)
+    return run_ids
+
+
+def run_plan(store: Store, run_id: str) -> Plan:
+    run = store.run(run_id)
+    if run is None:
+        raise GhvaeError(f"no run {run_id!r} in {store.runs_dir}; `ghvae status` lists the runs")
+    raw = yaml.safe_load(run["plan_yaml"])
+    overrides = json.loads(run["overrides"])
+    from orchestrator.plan import sweep_members
+
+    data = next(d for o, d in sweep_members(raw) if o == overrides)
+    return validate_plan_mapping(data, run["plan_path"])
+
+
+def add_finetune(store: Store, run_id: str, steps: int, lr: float | None) -> None:
+    """Append end-to-end fine-tuning after the greedy stages of a run (and point run.json at it)."""
+    plan = run_plan(store, run_id)
+    if any(j["id"] == "finetune" for j in store.jobs(run_id)):
+        raise GhvaeError(f"run {run_id} already has a fine-tuning job; `ghvae resume {run_id}` continues it")
+    fields = {"steps": steps} | ({"lr": lr} if lr is not None else {})
+    plan.finetune = FinetuneSpec(**fields)
+    jobs = [j for j in expand(plan) if j.id == "finetune"]
+    store.add_jobs(run_id, _job_rows(jobs, store.runs_dir, plan.resources.retries))
+    run_json = store.runs_dir / run_id / "run.json"
+    info = json.loads(run_json.read_text())
+    info["final_model"] = str((work_dir(store.runs_dir, jobs[0].key) / "model").resolve())
+    atomic_write_json(run_json, info)
+    store.set_run(run_id, state="pending", ended=None)
+
+
+def reset_for_resume(store: Store, run_id: str) -> None:
+    """Every job that is not done goes back to pending; done jobs are kept as they are."""
+    if store.run(run_id) is None:
+        raise GhvaeError(f"no run {run_id!r} in {store.runs_dir}")
+    for job in store.jobs(run_id):
+        if job["state"] != "done" and not (job["state"] == "running" and _alive(job["pid"])):
+            store.set_job(run_id, job["id"], state="pending", attempts=0, exit_code=None)
+    store.set_run(run_id, state="pending", ended=None)
+
+
+def cancel_run(store: Store, run_id: str) -> None:
+    """Ask the run's scheduler to stop its jobs at their next checkpoint; without one, signal them directly."""
+    run = store.run(run_id)
+    if run is None:
+        raise GhvaeError(f"no run {run_id!r} in {store.runs_dir}")
+    store.set_run(run_id, state="cancelling")
+    if not _alive(run["scheduler_pid"]):
+        import signal
+
+        for job in store.jobs(run_id):
+            if job["state"] == "running" and _alive(job["pid"]):
+                os.killpg(job["pid"], signal.SIGTERM)
+            if job["state"] in ("running", "pending"):
+                store.set_job(run_id, job["id"], state="cancelled")
+        store.set_run(run_id, state="cancelled", ended=time.time())
+
+
+@dataclass
+class Running:
+    run_id: str
+    job: dict[str, Any]
+    handle: Handle
+    terminated: bool = False
+
+
+class Scheduler:
+    def __init__(
+        self, store: Store, run_ids: list[str], backend: Backend, max_parallel: int, quiet: bool = False
+    ) -> None:
+        self.store, self.run_ids, self.backend = store, run_ids, backend
+        self.max_parallel = max_parallel
+        self.running: dict[tuple[str, str], Running] = {}
+        self.quiet = quiet
+        self._last_report = 0.0
+
+    def say(self, message: str) -> None:
+        if not self.quiet:
+            print(message, file=sys.stderr, flush=True)
+
+    def run(self) -> dict[str, str]:
+        for run_id in self.run_ids:
+            self.store.set_run(run_id, state="running", scheduler_pid=os.getpid())
+        try:
+            while True:
+                active = [r for r in self.run_ids if self.store.run(r)["state"] in ("running", "cancelling")]
+                self._reap()
+                if not active and not self.running:
+                    break
+                for run_id in active:
+                    self._advance(run_id)
+                self._report()
+                time.sleep(0.3)
+        finally:
+            for running in self.running.values():
+                running.handle.terminate()
+            self.backend.close()
+        return {r: self.store.run(r)["state"] for r in self.run_ids}
+
+    # -- one pass over a run ---------------------------------------------------------------------------
+    def _advance(self, run_id: str) -> None:
+        run = self.store.run(run_id)
+        jobs = {j["id"]: j for j in self.store.jobs(run_id)}
+        if run["state"] == "cancelling":
+            for (rid, _), running in self.running.items():
+                if rid == run_id and not running.terminated:
+                    running.handle.terminate()  # once: a second SIGTERM would kill the stage mid-checkpoint
+                    running.terminated = True
+            if not any(rid == run_id for rid, _ in self.running):
+                for job in jobs.values():
+                    if job["state"] == "pending":
+                        self.store.set_job(run_id, job["id"], state="cancelled")
+                self.store.set_run(run_id, state="cancelled", ended=time.time())
+                self.say(f"[{run_id}] cancelled")
+            return
+        failed = [j for j in jobs.values() if j["state"] == "failed"]
+        if failed:
+            if not any(rid == run_id for rid, _ in self.running):
+                self.store.set_run(run_id, state="failed", ended=time.time())
+                self.say(f"[{run_id}] failed: job {failed[0]['id']}")
+            return
+        if all(j["state"] == "done" for j in jobs.values()):
+            self.store.set_run(run_id, state="done", ended=time.time())
+            self.say(f"[{run_id}] done")
+            return
+        for job in jobs.values():
+            if job["state"] != "pending" or any(jobs[d]["state"] != "done" for d in job["deps"]):
+                continue
+            work = Path(job["work_dir"])
+            if (work / "result.json").is_file():
+                self._finish(run_id, job, 0, reused=True)
+                continue
+            if self._slots_used() + job["processes"] > self.max_parallel and self.running:
+                return
+            if not self.store.claim(job["key"], run_id, job["id"]):
+                continue  # another run or scheduler is working on this very job: wait for its result
+            self._launch(run_id, job, jobs)
+
+    def _slots_used(self) -> int:
+        return sum(r.job["processes"] for r in self.running.values())
+
+    def _launch(self, run_id: str, job: dict[str, Any], jobs: dict[str, dict[str, Any]]) -> None:
+        work = Path(job["work_dir"])
+        work.mkdir(parents=True, exist_ok=True)
+        outputs = {dep_id: Path(dep["work_dir"]) for dep_id, dep in jobs.items()}
+        spec = resolve(job["spec"], outputs)
+        if job["kind"] == "cache":
+            spec["checkpoint"] = str(Path(spec["checkpoint"]))
+        if job["kind"] in ("train", "finetune") and spec.get("feature_cache"):
+            spec["feature_cache"] = str(Path(spec["feature_cache"]))
+        job_file = work / "job.json"
+        atomic_write_json(
+            job_file,
+            {"kind": job["kind"], "spec": spec, "work_dir": str(work), "run_id": run_id, "job_id": job["id"]},
+        )
+        if job["kind"] in (
+            "train",
+            "finetune",
+        ):  # the stage's config, readable by people and `ghvae memory RUN`
+            (work / "stage.yaml").write_text(yaml.safe_dump({**spec, "output": str(work)}))
+        argv = (
+            eval_argv(job["kind"], spec, work)
+            if job["kind"].startswith("eval")
+            else job_argv(job["kind"], job_file, job["processes"])
+        )
+        plan = run_plan(self.store, run_id)
+        cpus = plan.resources.cpus_per_job * job["processes"]
+        gpus = plan.resources.gpus_per_stage if job["kind"] in ("train", "finetune") else 0
+        handle = self.backend.launch(argv, work / "log.txt", cpus, gpus)
+        attempts = job["attempts"] + 1
+        self.store.set_job(
+            run_id,
+            job["id"],
+            state="running",
+            attempts=attempts,
+            pid=handle.pid,
+            started=time.time(),
+            ended=None,
+            exit_code=None,
+        )
+        self.running[(run_id, job["id"])] = Running(run_id, job, handle)
+        self.say(
+            f"[{run_id}] {job['id']}: started (attempt {attempts}/{job['max_attempts']}, pid {handle.pid})"
+        )
+
+    # -- finished processes ----------------------------------------------------------------------------
+    def _reap(self) -> None:
+        for ident, running in list(self.running.items()):
+            code = running.handle.poll()
+            if code is None:
+                continue
+            del self.running[ident]
+            job = next(j for j in self.store.jobs(running.run_id) if j["id"] == running.job["id"])
+            self._finish(running.run_id, job, code)
+
+    def _finish(self, run_id: str, job: dict[str, Any], code: int, reused: bool = False) -> None:
+        work = Path(job["work_dir"])
+        fields: dict[str, Any] = {"ended": time.time(), "exit_code": code, "pid": job["pid"]}
+        if code == 0 and (work / "result.json").is_file():
+            result = json.loads((work / "result.json").read_text())
+            flat = {**result.get("train", {}), **result}
+            fields.update(
+                state="done",
+                peak_memory=result.get("peak_memory_bytes"),
+                reused=int(reused),
+                last_metrics={k: v for k, v in flat.items() if isinstance(v, int | float)} or None,
+            )
+            self.say(f"[{run_id}] {job['id']}: {'reused' if reused else 'done'}")
+        elif code == EXIT_CANCELLED:
+            fields["state"] = "cancelled"
+            self.say(f"[{run_id}] {job['id']}: cancelled at a checkpoint")
+        elif code == EXIT_INVALID_INPUT:
+            fields.update(state="pending", attempts=job["attempts"] - 1)
+            for dep in self.store.jobs(run_id):
+                if dep["id"] in job["deps"] and dep["kind"] == "cache":
+                    Path(dep["work_dir"], "result.json").unlink(missing_ok=True)
+                    self.store.set_job(run_id, dep["id"], state="pending", attempts=0)
+            self.say(f"[{run_id}] {job['id']}: its feature cache is invalid; rebuilding it")
+        elif job["attempts"] < job["max_attempts"] and self.store.run(run_id)["state"] != "cancelling":
+            fields["state"] = "pending"
+            self.say(f"[{run_id}] {job['id']}: exited {code}; retrying")
+        else:
+            fields["state"] = "failed"
+            self.say(
+                f"[{run_id}] {job['id']}: FAILED (exit {code}); last lines of {job['log_path']}:\n{tail(Path(job['log_path']))}"
+            )
+        self.store.set_job(run_id, job["id"], **fields)
+        self.store.release(job["key"])
+
+    def _report(self) -> None:
+        now = time.time()
+        if now - self._last_report < 15 or not self.running:
+            return
+        self._last_report = now
+        for running in self.running.values():
+            metrics = last_metrics(Path(running.job["work_dir"]))
+            if metrics:
+                self.store.set_job(running.run_id, running.job["id"], last_metrics=metrics)
+                shown = " ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k in ("step", "loss", "mse"))
+                self.say(f"[{running.run_id}] {running.job['id']}: {shown}")
+
+
+def eval_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
+    base = [sys.executable, "-m", "ghvae_cli.main", "eval"]
+    out = ["--out", str(work / "result.json")]
+    if kind == "eval-video":
+        return [
+            *base,
+            "video",
+            spec["checkpoint"],
+            "--data-spec",
+            json.dumps(spec["data"]),
+            "--samples",
+            str(spec["samples"]),
+            "--windows",
+            str(spec["windows"]),
+            "--seed",
+            str(spec["seed"]),
+            "--grid",
+            str(work / "predictions.png"),
+            *out,
+        ]
+    model = ["--model", spec["model"]] if spec["model"] in ("oracle", "random") else [spec["model"]]
+    return [
+        *base,
+        "plan",
+        *model,
+        "--env",
+        spec["env"],
+        "--tasks",
+        spec["tasks"],
+        "--trials",
+        str(spec["trials"]),
+        "--planner",
+        spec["planner"],
+        "--seed",
+        str(spec["seed"]),
+        "--record",
+        str(work / "record"),
+        *out,
+    ]
+
+
+def last_metrics(work: Path) -> dict[str, Any] | None:
+    path = work / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    lines = path.read_text().strip().splitlines()
+    return json.loads(lines[-1]) if lines else None
+
+
+def tail(path: Path, lines: int = 15) -> str:
+    if not path.is_file():
+        return "(no log)"
+    return "\n".join("    " + line for line in path.read_text(errors="replace").splitlines()[-lines:])
+
+
+def default_parallel(store: Store, run_ids: list[str]) -> int:
+    plan = run_plan(store, run_ids[0])
+    if plan.resources.max_parallel:
+        return plan.resources.max_parallel
+    return max(1, int((os.cpu_count() or 1) / plan.resources.cpus_per_job))
+
+
+def schedule(
+    runs_dir: Path,
+    run_ids: list[str],
+    backend: str | None = None,
+    address: str | None = None,
+    quiet: bool = False,
+) -> dict[str, str]:
+    store = Store(runs_dir)
+    name = backend or store.run(run_ids[0])["backend"]
+    plan = run_plan(store, run_ids[0])
+    scheduler = Scheduler(
+        store,
+        run_ids,
+        make_backend(name, address or plan.resources.address),
+        default_parallel(store, run_ids),
+        quiet,
+    )
+    return scheduler.run()

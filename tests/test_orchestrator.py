@@ -1,0 +1,357 @@
+"""The orchestrator: plans, one process per job, the feature cache, resume, cancel, Ray, torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+
+from ghvae.features import FeatureCache, FeatureCacheError, build_feature_cache
+from ghvae.synthetic import SyntheticShapes
+from orchestrator.plan import PlanError, load_plan
+from orchestrator.store import Store
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY_PLAN = {
+    "name": "tiny",
+    "seed": 0,
+    "dataset": {
+        "synthetic": {"episodes": 24, "episode_length": 10},
+        "resolution": 32,
+        "context": 2,
+        "horizon": 4,
+    },
+    "model": {"preset": "tiny", "modules": 2},
+    "stages": {
+        "steps": 12,
+        "batch_size": 4,
+        "lr": 0.003,
+        "checkpoint_every": 4,
+        "log_every": 2,
+        "cache_dtype": "float32",
+    },
+    "resources": {"retries": 0, "max_parallel": 2},
+}
+
+
+def write_plan(tmp: Path, name: str, **changes) -> Path:
+    plan = json.loads(json.dumps(TINY_PLAN))
+    for dotted, value in changes.items():
+        node = plan
+        *head, last = dotted.split("__")
+        for key in head:
+            node = node.setdefault(key, {})
+        node[last] = value
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(plan))
+    return path
+
+
+def ghvae(
+    *args: str, check: bool = True, timeout: float = 300, env: dict | None = None
+) -> subprocess.CompletedProcess:
+    done = subprocess.run(
+        [sys.executable, "-m", "ghvae_cli.main", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+    if check:
+        assert done.returncode == 0, done.stderr[-4000:]
+    return done
+
+
+def jobs_of(runs: Path, run_id: str) -> dict[str, dict]:
+    return {j["id"]: j for j in Store(runs).jobs(run_id)}
+
+
+def final_weights(runs: Path, run_id: str) -> dict[str, torch.Tensor]:
+    final = Path(json.loads((runs / run_id / "run.json").read_text())["final_model"])
+    return load_file(final / "module_2.safetensors")
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    tmp = tmp_path_factory.mktemp("local")
+    runs = tmp / "runs"
+    run_id = ghvae("submit", str(write_plan(tmp, "tiny")), "--runs-dir", str(runs)).stdout.split()[0]
+    return runs, run_id
+
+
+def test_a_tiny_plan_runs_every_job_in_its_own_process_and_stage_two_reads_the_cache(
+    local_run, tmp_path: Path
+) -> None:
+    runs, run_id = local_run
+    jobs = jobs_of(runs, run_id)
+    assert list(jobs) == ["prepare", "train-1", "cache-1", "train-2"]
+    assert all(j["state"] == "done" and j["attempts"] == 1 for j in jobs.values())
+    assert len({j["pid"] for j in jobs.values()}) == 4
+    stage2 = json.loads((Path(jobs["train-2"]["work_dir"]) / "result.json").read_text())
+    assert stage2["feature_cache"] and stage2["encoders_loaded"] == []
+    assert jobs["train-2"]["peak_memory"] > 0
+    status = json.loads(ghvae("status", run_id, "--runs-dir", str(runs), "--json").stdout)
+    assert [j["state"] for j in status["jobs"]] == ["done"] * 4 and status["jobs"][1]["last_loss"] > 0
+
+    # The same plan without the cache, in the same runs directory: shared jobs are reused, not redone,
+    # and the final model equals the cached one to float tolerance.
+    plain = ghvae(
+        "submit", str(write_plan(tmp_path, "plain", stages__feature_cache=False)), "--runs-dir", str(runs)
+    ).stdout.split()[0]
+    again = jobs_of(runs, plain)
+    assert again["prepare"]["reused"] and again["train-1"]["reused"] and not again["train-2"]["reused"]
+    cached, uncached = final_weights(runs, run_id), final_weights(runs, plain)
+    for key in cached:
+        torch.testing.assert_close(cached[key], uncached[key], rtol=1e-4, atol=1e-5)
+
+
+def wait(predicate, timeout: float = 180, what: str = "condition") -> None:
+    deadline = time.time() + timeout
+    while not predicate():
+        assert time.time() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.2)
+
+
+def start_submit(plan: Path, runs: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "ghvae_cli.main", "submit", str(plan), "--runs-dir", str(runs)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def running_run(runs: Path) -> str:
+    wait(lambda: (runs / "state.sqlite").exists() and Store(runs).runs(), what="the run to be recorded")
+    return Store(runs).runs()[-1]["id"]
+
+
+def test_sigkill_of_a_stage_then_resume_keeps_finished_jobs_and_steps(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(tmp_path, "kill", model__modules=1, stages__steps=40, stages__checkpoint_every=5)
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(lambda: jobs_of(runs, run_id)["train-1"]["state"] == "running", what="train-1 to start")
+    work = Path(jobs_of(runs, run_id)["train-1"]["work_dir"])
+    wait(lambda: list((work / "checkpoints").glob("step-*/manifest.json")), what="a checkpoint")
+    os.kill(jobs_of(runs, run_id)["train-1"]["pid"], signal.SIGKILL)
+    submit.communicate(timeout=120)
+    assert submit.returncode != 0 and Store(runs).run(run_id)["state"] == "failed"
+    prepare_before = jobs_of(runs, run_id)["prepare"]
+    ghvae("resume", run_id, "--runs-dir", str(runs))
+    jobs = jobs_of(runs, run_id)
+    assert jobs["prepare"]["started"] == prepare_before["started"], "a finished job was re-run"
+    result = json.loads((work / "result.json").read_text())
+    assert result["resumed_from_step"] >= 5 and Store(runs).run(run_id)["state"] == "done"
+
+
+def test_cancel_stops_at_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(
+        tmp_path, "cancel", model__modules=1, stages__steps=300, stages__checkpoint_every=100000
+    )
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(
+        lambda: (Path(jobs_of(runs, run_id)["train-1"]["work_dir"]) / "metrics.jsonl").exists(),
+        what="training",
+    )
+    ghvae("cancel", run_id, "--runs-dir", str(runs))
+    submit.communicate(timeout=120)
+    jobs = jobs_of(runs, run_id)
+    assert Store(runs).run(run_id)["state"] == "cancelled" and jobs["train-1"]["state"] == "cancelled"
+    work = Path(jobs["train-1"]["work_dir"])
+    step = int(next((work / "checkpoints").iterdir()).name.removeprefix("step-"))
+    assert 0 < step < 300
+    ghvae("resume", run_id, "--runs-dir", str(runs))
+    result = json.loads((work / "result.json").read_text())
+    assert result["resumed_from_step"] == step and Store(runs).run(run_id)["state"] == "done"
+    assert jobs_of(runs, run_id)["prepare"]["started"] == jobs["prepare"]["started"]
+
+
+def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_file_is_rebuilt(
+    tmp_path: Path,
+) -> None:
+    from ghvae.config import load_model_config
+    from ghvae.train import StageConfig, train_stage
+    from orchestrator.worker import cache
+
+    data = {
+        "kind": "synthetic",
+        "episodes": 8,
+        "episode_length": 8,
+        "resolution": 32,
+        "context": 2,
+        "horizon": 4,
+    }
+    model = load_model_config("tiny", num_modules=1).to_dict()
+    first = train_stage(StageConfig(output=str(tmp_path / "s1"), model=model, data=data, steps=2))
+    dataset = SyntheticShapes(**{k: v for k, v in data.items() if k != "kind"}, split="all")
+    spec = {"checkpoint": first["model"], "levels": 1, "data": data, "dtype": "float16"}
+    made = cache(spec, tmp_path / "job")
+    assert made["reused"] is False and cache(spec, tmp_path / "job")["reused"] is True
+    features = FeatureCache.open(Path(made["path"]), 1)
+    features.check_valid_for(Path(first["model"]), dataset)
+    other_data = SyntheticShapes(**{k: v for k, v in data.items() if k != "kind"} | {"seed": 1}, split="all")
+    with pytest.raises(FeatureCacheError, match="computed for dataset"):
+        features.check_valid_for(Path(first["model"]), other_data)
+    retrained = train_stage(StageConfig(output=str(tmp_path / "s1b"), model=model, data=data, steps=3))
+    with pytest.raises(FeatureCacheError, match="other weights of encoders"):
+        features.check_valid_for(Path(retrained["model"]), dataset)
+    level = Path(made["path"]) / "level_1.npy"
+    level.write_bytes(level.read_bytes()[:-100])
+    with pytest.raises(FeatureCacheError, match="truncated"):
+        FeatureCache.open(Path(made["path"]), 1)
+    rebuilt = cache(spec, tmp_path / "job")
+    assert rebuilt["reused"] is False
+    FeatureCache.open(Path(rebuilt["path"]), 1)
+    fresh = build_feature_cache(
+        Path(first["model"]),
+        dataset.frames_array(),
+        1,
+        tmp_path / "fresh",
+        dataset_fingerprint=dataset.fingerprint,
+    )
+    assert torch.equal(
+        fresh.gather(torch.arange(4)[None])[0],
+        FeatureCache.open(Path(rebuilt["path"])).gather(torch.arange(4)[None])[0],
+    )
+
+
+def test_two_plans_submitted_at_once_both_finish_sharing_their_common_job(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    a = start_submit(write_plan(tmp_path, "a", model__modules=1, stages__steps=4), runs)
+    b = start_submit(write_plan(tmp_path, "b", model__modules=1, stages__steps=6), runs)
+    for process in (a, b):
+        _, err = process.communicate(timeout=300)
+        assert process.returncode == 0, err[-3000:]
+    store = Store(runs)
+    assert [r["state"] for r in store.runs()] == ["done", "done"]
+    prepares = [jobs_of(runs, r["id"])["prepare"] for r in store.runs()]
+    assert prepares[0]["work_dir"] == prepares[1]["work_dir"]
+    log = Path(prepares[0]["log_path"]).read_text()
+    assert log.count("=== ") == 1, "the shared prepare job ran twice"
+
+
+def test_a_stage_with_two_processes_runs_under_torchrun(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(
+        tmp_path,
+        "ddp",
+        model__modules=1,
+        stages__steps=4,
+        stages__batch_size=2,
+        resources__processes_per_stage=2,
+        resources__device="cpu",
+    )
+    run_id = ghvae("submit", str(plan), "--runs-dir", str(runs)).stdout.split()[0]
+    result = json.loads((Path(jobs_of(runs, run_id)["train-1"]["work_dir"]) / "result.json").read_text())
+    assert result["world_size"] == 2 and result["replicas_identical"]
+
+
+def test_the_ray_backend_runs_the_same_plan_with_the_same_result(local_run, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    ray_bin = Path(sys.executable).parent / "ray"
+    port = 6390
+    # Ray 2.61 authenticates every cluster with a token: the head and our driver share a fresh one.
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
+    start = [
+        str(ray_bin),
+        "start",
+        "--head",
+        "--node-ip-address",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--num-cpus",
+        "2",
+        "--include-dashboard",
+        "false",
+        "--disable-usage-stats",
+    ]
+    try:
+        subprocess.run(start, check=True, capture_output=True, env=env, timeout=120)
+        runs = tmp_path / "runs"
+        out = ghvae(
+            "submit",
+            str(write_plan(tmp_path, "tiny")),
+            "--backend",
+            "ray",
+            "--address",
+            f"127.0.0.1:{port}",
+            "--runs-dir",
+            str(runs),
+            timeout=400,
+            env=env,
+        )
+        run_id = out.stdout.split()[0]
+        assert Store(runs).run(run_id)["backend"] == "ray"
+        assert all(j["state"] == "done" for j in jobs_of(runs, run_id).values())
+        local_runs, local_id = local_run
+        ray_weights, local_weights = final_weights(runs, run_id), final_weights(local_runs, local_id)
+        for key in local_weights:
+            torch.testing.assert_close(ray_weights[key], local_weights[key], rtol=0, atol=0)
+    finally:
+        subprocess.run([str(ray_bin), "stop", "--force"], capture_output=True, env=env, timeout=120)
+
+
+BAD_PLANS = [
+    ({"stages__lr": "fast"}, "stages.lr"),
+    ({"stages__stepz": 3}, "stages.stepz: unknown key"),
+    ({"model__modules": 0}, "model.modules"),
+    ({"model__modules": 9}, "defines 4 modules"),
+    ({"dataset__horizon": 20}, "exceeds synthetic episode_length"),
+    ({"resources__backend": "slurm"}, "resources.backend"),
+    ({"model__preset": "huge"}, "unknown preset"),
+    ({"evaluations": [{"kind": "plan"}]}, "evaluations.0: a plan evaluation needs env and tasks"),
+    ({"sweep": {"grid": {"model.modules": [1, 7]}}}, "sweep member {'model.modules': 7}"),
+]
+
+
+@pytest.mark.parametrize(("changes", "message"), BAD_PLANS)
+def test_a_malformed_plan_is_refused_with_its_field_path(tmp_path: Path, changes: dict, message: str) -> None:
+    path = write_plan(tmp_path, "bad", **changes)
+    with pytest.raises(PlanError) as error:
+        load_plan(path)
+    assert message in str(error.value) and str(path) in str(error.value)
+
+
+def test_bad_yaml_and_a_missing_plan_exit_non_zero_with_the_reason(tmp_path: Path) -> None:
+    (tmp_path / "broken.yaml").write_text("dataset: [unclosed")
+    done = ghvae("submit", str(tmp_path / "broken.yaml"), "--runs-dir", str(tmp_path / "runs"), check=False)
+    assert done.returncode == 2 and "not valid YAML" in done.stderr
+    done = ghvae("submit", str(tmp_path / "nope.yaml"), "--runs-dir", str(tmp_path / "runs"), check=False)
+    assert done.returncode == 2 and "no such plan file" in done.stderr
+    assert not (tmp_path / "runs" / "work").exists()
+
+
+def test_a_sweep_expands_into_one_run_per_member() -> None:
+    from orchestrator.jobs import expand
+    from orchestrator.plan import sweep_members, validate_plan_mapping
+
+    raw = json.loads(json.dumps(TINY_PLAN)) | {
+        "sweep": {"grid": {"model.modules": [1, 2], "model.prior": ["learned", "uniform"]}}
+    }
+    members = sweep_members(raw)
+    assert [o for o, _ in members] == [
+        {"model.modules": 1, "model.prior": "learned"},
+        {"model.modules": 1, "model.prior": "uniform"},
+        {"model.modules": 2, "model.prior": "learned"},
+        {"model.modules": 2, "model.prior": "uniform"},
+    ]
+    plans = [expand(validate_plan_mapping(data, "sweep")) for _, data in members]
+    # K = 1 and K = 2 with the same prior share their first stage.
+    assert plans[0][1].key == plans[2][1].key and plans[0][1].key != plans[1][1].key
