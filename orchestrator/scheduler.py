@@ -79,6 +79,7 @@ def create_runs(plan_path: Path, runs_dir: Path, backend: str | None = None) -> 
                 "plan": str(plan_path),
                 "overrides": overrides,
                 "final_model": str(final.resolve()),
+                "jobs": {j.id: str(work_dir(runs_dir, j.key).resolve()) for j in jobs},
             },
         )
         run_ids.append(run_id)
@@ -109,6 +110,7 @@ def add_finetune(store: Store, run_id: str, steps: int, lr: float | None) -> Non
     run_json = store.runs_dir / run_id / "run.json"
     info = json.loads(run_json.read_text())
     info["final_model"] = str((work_dir(store.runs_dir, jobs[0].key) / "model").resolve())
+    info["jobs"]["finetune"] = str(work_dir(store.runs_dir, jobs[0].key).resolve())
     atomic_write_json(run_json, info)
     store.set_run(run_id, state="pending", ended=None)
 
