@@ -1,0 +1,98 @@
+"""MuJoCo environments behind one wrapper, `SimEnv`, made by name with `make_env`.
+
+Names: `tabletop-push` (ours), `metaworld/<task>` (e.g. `metaworld/push-v3`), or any gymnasium id,
+including gymnasium's `module:EnvId` form (the module is imported first so it can register the id).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from ghvae.envs.base import EnvError, SimEnv
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+__all__ = ["ENV_NAMES", "EnvError", "SimEnv", "make_env"]
+
+ENV_NAMES = ("tabletop-push", "metaworld/<task>", "<gymnasium id>", "<module>:<EnvId>")
+_RENDER_KWARGS = ("antialias", "upright")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, tuple | list):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    return value
+
+
+def make_env(
+    name: str,
+    *,
+    resolution: int = 64,
+    camera: str | None = None,
+    seed: int | None = None,
+    **kwargs: Any,
+) -> SimEnv:
+    """Make, and reset once with `seed`, the environment `name`.
+
+    Keyword arguments go to the environment, except `antialias` and `upright` (rendering) and, for
+    gymnasium and Meta-World environments, `action_repeat`; `ee_body` names the end-effector body of a
+    generic gymnasium environment. `env.make_kwargs` holds what remakes the same environment.
+    """
+    render = {k: kwargs.pop(k) for k in _RENDER_KWARGS if k in kwargs}
+    recorded = _jsonable({**kwargs, **render})
+    backend = _make_backend(name, kwargs)
+    try:
+        env = SimEnv(name, backend, resolution=resolution, camera=camera, make_kwargs={}, **render)
+    except BaseException:
+        backend.close()
+        raise
+    env.make_kwargs = {"resolution": resolution, "camera": env.camera, **recorded}
+    env.reset(seed=seed)
+    return env
+
+
+def _make_backend(name: str, kwargs: dict[str, Any]) -> Any:
+    from ghvae.envs.backends import GymBackend, TabletopBackend, mujoco_core
+
+    if name == "tabletop-push":
+        return TabletopBackend(**kwargs)
+    from ghvae.envs.metaworld_backend import (
+        DEFAULT_REPEAT,
+        MetaWorldBackend,
+        is_metaworld_env,
+        make_metaworld_core,
+    )
+
+    if name.startswith("metaworld/"):
+        repeat = kwargs.pop("action_repeat", DEFAULT_REPEAT)
+        binary = kwargs.pop("binary_gripper", True)
+        core = make_metaworld_core(name.split("/", 1)[1], **kwargs)
+        return MetaWorldBackend(core, action_repeat=repeat, binary_gripper=binary)
+
+    import gymnasium as gym
+
+    repeat = kwargs.pop("action_repeat", None)
+    ee_body = kwargs.pop("ee_body", None)
+    binary = kwargs.pop("binary_gripper", True)
+    kwargs.setdefault("disable_env_checker", True)  # we step the unwrapped core; its warnings are noise here
+    try:
+        env = gym.make(name, **kwargs)
+    except (gym.error.Error, ModuleNotFoundError, ImportError, TypeError) as error:
+        raise EnvError(
+            f"cannot make environment {name!r}: {error}. Use 'tabletop-push', 'metaworld/<task>' "
+            "(e.g. metaworld/push-v3), or a registered gymnasium id, 'module:EnvId' to import its module "
+            "first"
+        ) from None
+    try:
+        core = mujoco_core(env, name)
+        if is_metaworld_env(core):
+            return MetaWorldBackend(
+                core, reset_env=env, action_repeat=repeat or DEFAULT_REPEAT, binary_gripper=binary
+            )
+        return GymBackend(env, name, action_repeat=repeat or 1, ee_body=ee_body)
+    except BaseException:
+        env.close()
+        raise
