@@ -209,6 +209,29 @@ def validate_plan_mapping(data: Any, source: str) -> Plan:
     return plan
 
 
+def check_against_dataset(plan: Plan, source: str) -> None:
+    """A dataset already on disk must hold episodes long enough for one window of context + horizon."""
+    d = plan.dataset
+    location = d.root or d.repo_id
+    if location is None or (d.root is not None and not (Path(d.root) / "meta" / "info.json").is_file()):
+        return  # synthetic, or collected by the plan itself (collect.steps is checked above)
+    from ghvae.data.lerobot_io import open_layout
+
+    try:
+        layout = open_layout(location)
+    except GhvaeError as error:
+        if d.collect is not None:
+            return
+        raise PlanError(f"{source}: dataset: {error}") from None
+    window = (d.context + d.horizon - 1) * d.stride + 1
+    longest = max((e.length for e in layout.episodes), default=0)
+    if longest < window:
+        raise PlanError(
+            f"{source}: dataset.horizon: context + horizon = {d.context + d.horizon} frames (stride {d.stride}) "
+            f"need episodes of {window} frames; the longest episode of {location} has {longest}"
+        )
+
+
 def load_plan(path: Path) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Plan]]]:
     """The raw mapping and its validated sweep members; every member is checked before anything runs."""
     path = Path(path)
@@ -227,7 +250,9 @@ def load_plan(path: Path) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Pl
     members = []
     for overrides, data in sweep_members(raw):
         label = f"{path} (sweep member {overrides})" if overrides else str(path)
-        members.append((overrides, validate_plan_mapping(data, label)))
+        plan = validate_plan_mapping(data, label)
+        check_against_dataset(plan, label)
+        members.append((overrides, plan))
     return raw, members
 
 

@@ -75,7 +75,7 @@ def cache(spec: dict[str, Any], work: Path) -> dict[str, Any]:
 
 
 def collect(spec: dict[str, Any], work: Path) -> dict[str, Any]:
-    from ghvae.data.collect import collect_dataset
+    from ghvae.data.collect import collect_dataset, report_dict
 
     out = Path(spec["out"])
     info = out / "meta" / "info.json"
@@ -92,7 +92,7 @@ def collect(spec: dict[str, Any], work: Path) -> dict[str, Any]:
         policy=spec["policy"],
         env_kwargs=spec.get("env_kwargs") or None,
     )
-    return {"out": str(out), **{k: v for k, v in vars(report).items() if isinstance(v, int | float | str)}}
+    return {"out": str(out), **{k: v for k, v in report_dict(report).items() if isinstance(v, int | float | str)}}
 
 
 def main(job_file: Path) -> int:
