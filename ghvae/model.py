@@ -107,7 +107,7 @@ class StepOptions:
     """Memory trade-offs of one training step (the profiler weighs them; training may use them)."""
 
     checkpoint_frozen_decoders: bool = False  # recompute frozen decoders' activations in backward
-    checkpoint_trainable: bool = False  # activation checkpointing of every trainable sub-network
+    checkpoint_trainable: bool = False  # recompute trainable encoders, decoders and projection in backward
     frozen_dtype: torch.dtype | None = None  # hold the frozen modules in e.g. bfloat16 (GHVAE.cast_frozen)
 
 
@@ -174,7 +174,11 @@ class GHVAE(nn.Module):
 
     # -- the hierarchy ----------------------------------------------------------------------------
     def encode(
-        self, frames: torch.Tensor, levels: int, features: list[torch.Tensor] | None = None
+        self,
+        frames: torch.Tensor,
+        levels: int,
+        features: list[torch.Tensor] | None = None,
+        options: StepOptions = StepOptions(),
     ) -> list[torch.Tensor]:
         """Frames [N, 3, H, W] -> [h^1, ..., h^levels]; levels given in `features` are taken as they are."""
         hs = [f.float() for f in (features or [])]
@@ -189,7 +193,7 @@ class GHVAE(nn.Module):
                 with torch.no_grad():
                     h = self._frozen_call(encoder, h)
             else:
-                h = encoder(h)
+                h = self._run(encoder, j + 1, options, h)
             hs.append(h)
         return hs
 
@@ -236,7 +240,7 @@ class GHVAE(nn.Module):
         batch, length = frames.shape[:2]
         flat = frames.flatten(0, 1)
         flat_features = [f.flatten(0, 1) for f in features] if features else None
-        hs = [h.unflatten(0, (batch, length)) for h in self.encode(flat, top, flat_features)]
+        hs = [h.unflatten(0, (batch, length)) for h in self.encode(flat, top, flat_features, options)]
         actions = self.actions(actions, batch, length - 1)
         head = self.stack[top - 1].latent
 

@@ -161,13 +161,13 @@ def stage_step(
     frames = batch["frames"].to(world.device).float() / 255.0
     actions = batch["actions"].to(world.device)
     features = [f.to(world.device) for f in batch["features"]] if batch.get("features") else None
+    optimizer.zero_grad(set_to_none=True)  # before the forward: last step's gradients need not outlive it
     with torch.autocast(
         world.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None
     ):
         out = model.loss(frames, actions, context, features, options)
     if not all_true(bool(torch.isfinite(out.loss)), world):
         raise NonFiniteLossError(f"loss is {out.loss.item()} (NaN or infinite)")
-    optimizer.zero_grad(set_to_none=True)
     out.loss.backward()
     average_gradients(params, world)
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip) if grad_clip else torch.tensor(0.0)

@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "ghvae_cli.cmd_orchestrator",
     "ghvae_cli.cmd_memory",
     "ghvae_cli.cmd_eval",
+    "ghvae_cli.cmd_report",
 ]
 
 

@@ -116,14 +116,19 @@ def expand(plan: Plan) -> list[Job]:
         final = "finetune"
     for i, evaluation in enumerate(plan.evaluations, start=1):
         if evaluation.kind == "video":
-            spec = {
-                "checkpoint": {"$output": final, "path": "model"},
-                "data": data,
-                "samples": evaluation.samples,
-                "windows": evaluation.windows,
-                "seed": evaluation.seed,
-            }
-            jobs.append(Job(f"eval-video-{i}", "eval-video", spec, deps=[final]))
+            scored = (
+                [j.id for j in jobs if j.kind in ("train", "finetune")] if evaluation.per_stage else [final]
+            )
+            for model_job in scored:
+                spec = {
+                    "checkpoint": {"$output": model_job, "path": "model"},
+                    "data": data,
+                    "samples": evaluation.samples,
+                    "windows": evaluation.windows,
+                    "seed": evaluation.seed,
+                }
+                suffix = f"-{model_job}" if evaluation.per_stage else ""
+                jobs.append(Job(f"eval-video-{i}{suffix}", "eval-video", spec, deps=[model_job]))
             continue
         deps = [final]
         if evaluation.collect_tasks is not None:

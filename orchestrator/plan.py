@@ -112,6 +112,7 @@ class EvalSpec(Strict):
     kind: Literal["video", "plan"]
     samples: int = Field(3, ge=1)  # video: best of N samples
     windows: int = Field(64, ge=1)  # video: held-out windows scored
+    per_stage: bool = False  # video: score every stage's model (and the fine-tuned one), not only the final
     env: str | None = None  # plan
     tasks: str | None = None  # plan: LeRobot dataset of goal episodes
     collect_tasks: CollectSpec | None = None  # plan: collect the goal episodes first if missing
@@ -153,6 +154,7 @@ class Plan(Strict):
     evaluations: list[EvalSpec] = Field(default_factory=list)
     resources: ResourcesSpec = ResourcesSpec()
     sweep: SweepSpec | None = None
+    report: bool = True  # end with `ghvae report`: runs/<id>/report.md
 
 
 def _format_errors(source: str, error: ValidationError) -> str:

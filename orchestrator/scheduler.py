@@ -59,6 +59,10 @@ def create_runs(plan_path: Path, runs_dir: Path, backend: str | None = None) -> 
     for overrides, plan in members:
         jobs = expand(plan)
         run_id = f"{plan.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+        if plan.report:
+            report = Job("report", "report", {"run": run_id, "runs_dir": str(Path(runs_dir).resolve())}, deps=[j.id for j in jobs])
+            report.compute_key([j.key for j in jobs])
+            jobs.append(report)
         chosen = backend or plan.resources.backend
         store.create_run(
             run_id,
@@ -245,8 +249,8 @@ class Scheduler:
         ):  # the stage's config, readable by people and `ghvae memory RUN`
             (work / "stage.yaml").write_text(yaml.safe_dump({**spec, "output": str(work)}))
         argv = (
-            eval_argv(job["kind"], spec, work)
-            if job["kind"].startswith("eval")
+            command_argv(job["kind"], spec, work)
+            if job["kind"].startswith("eval") or job["kind"] == "report"
             else job_argv(job["kind"], job_file, job["processes"])
         )
         plan = run_plan(self.store, run_id)
@@ -326,9 +330,12 @@ class Scheduler:
                 self.say(f"[{running.run_id}] {running.job['id']}: {shown}")
 
 
-def eval_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
-    base = [sys.executable, "-m", "ghvae_cli.main", "eval"]
+def command_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
+    """Evaluations and the report run as their own `ghvae` commands (they write result.json via --out)."""
     out = ["--out", str(work / "result.json")]
+    if kind == "report":
+        return [sys.executable, "-m", "ghvae_cli.main", "report", spec["run"], "--runs-dir", spec["runs_dir"], *out]
+    base = [sys.executable, "-m", "ghvae_cli.main", "eval"]
     if kind == "eval-video":
         return [
             *base,

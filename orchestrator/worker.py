@@ -92,7 +92,10 @@ def collect(spec: dict[str, Any], work: Path) -> dict[str, Any]:
         policy=spec["policy"],
         env_kwargs=spec.get("env_kwargs") or None,
     )
-    return {"out": str(out), **{k: v for k, v in report_dict(report).items() if isinstance(v, int | float | str)}}
+    return {
+        "out": str(out),
+        **{k: v for k, v in report_dict(report).items() if isinstance(v, int | float | str)},
+    }
 
 
 def main(job_file: Path) -> int:

@@ -42,6 +42,7 @@ TINY_PLAN = {
         "cache_dtype": "float32",
     },
     "resources": {"retries": 0, "max_parallel": 2},
+    "report": False,
 }
 
 
@@ -87,7 +88,7 @@ def final_weights(runs: Path, run_id: str) -> dict[str, torch.Tensor]:
 def local_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     tmp = tmp_path_factory.mktemp("local")
     runs = tmp / "runs"
-    run_id = ghvae("submit", str(write_plan(tmp, "tiny")), "--runs-dir", str(runs)).stdout.split()[0]
+    run_id = ghvae("submit", str(write_plan(tmp, "tiny", report=True)), "--runs-dir", str(runs)).stdout.split()[0]
     return runs, run_id
 
 
@@ -96,14 +97,16 @@ def test_a_tiny_plan_runs_every_job_in_its_own_process_and_stage_two_reads_the_c
 ) -> None:
     runs, run_id = local_run
     jobs = jobs_of(runs, run_id)
-    assert list(jobs) == ["prepare", "train-1", "cache-1", "train-2"]
+    assert list(jobs) == ["prepare", "train-1", "cache-1", "train-2", "report"]
     assert all(j["state"] == "done" and j["attempts"] == 1 for j in jobs.values())
-    assert len({j["pid"] for j in jobs.values()}) == 4
+    assert len({j["pid"] for j in jobs.values()}) == 5
+    report = (runs / run_id / "report.md").read_text()
+    assert "## Stages" in report and "train-2" in report and "## Memory" in report
     stage2 = json.loads((Path(jobs["train-2"]["work_dir"]) / "result.json").read_text())
     assert stage2["feature_cache"] and stage2["encoders_loaded"] == []
     assert jobs["train-2"]["peak_memory"] > 0
     status = json.loads(ghvae("status", run_id, "--runs-dir", str(runs), "--json").stdout)
-    assert [j["state"] for j in status["jobs"]] == ["done"] * 4 and status["jobs"][1]["last_loss"] > 0
+    assert [j["state"] for j in status["jobs"]] == ["done"] * 5 and status["jobs"][1]["last_loss"] > 0
 
     # The same plan without the cache, in the same runs directory: shared jobs are reused, not redone,
     # and the final model equals the cached one to float tolerance.

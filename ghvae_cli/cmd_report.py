@@ -1,0 +1,192 @@
+"""`ghvae report RUN`: the run's results as runs/<id>/report.md, with its pictures.
+
+It reads the store and each job's result, so it ties the orchestrator's records to the profiler's memory
+report: that is why it lives in the command line, the one layer that may import both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from ghvae.fileio import atomic_write_text
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "report", help="write runs/<id>/report.md: stages, predictions, memory, planning"
+    )
+    p.add_argument("run")
+    p.add_argument("--runs-dir", type=Path, default=Path("runs"))
+    p.add_argument("--out", type=Path, default=None, help="also write a small JSON result here (report jobs)")
+    p.set_defaults(func=report_command)
+
+
+def _result(job: dict[str, Any]) -> dict[str, Any] | None:
+    path = Path(job["work_dir"]) / "result.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _link(target: Path, run_dir: Path) -> str:
+    return os.path.relpath(target, run_dir)
+
+
+def _num(value: Any, digits: int = 3) -> str:
+    return f"{value:.{digits}f}" if isinstance(value, int | float) else "–"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(r) + " |" for r in rows),
+    ]
+
+
+def memory_section(run_dir: Path, out_dir: Path) -> list[str]:
+    """The profiler's estimate for this run's stages beside what they measured, and the curve per K."""
+    from profiling.sources import estimate_stage, find_stages, format_stages
+
+    try:
+        records = find_stages(run_dir)
+    except Exception as error:  # a run without finished stages has no memory section
+        return [f"(no memory report: {error})"]
+    estimates = [estimate_stage(r) for r in records]
+    return ["```", format_stages(records, estimates).rstrip(), "```"]
+
+
+def build_report(run_id: str, runs_dir: Path) -> Path:
+    from orchestrator.store import Store
+
+    store = Store(runs_dir)
+    run = store.run(run_id)
+    if run is None:
+        from ghvae.errors import GhvaeError
+
+        raise GhvaeError(f"no run {run_id!r} in {runs_dir}; `ghvae status` lists the runs")
+    run_dir = runs_dir / run_id
+    jobs = [j for j in store.jobs(run_id) if j["kind"] != "report"]
+    lines = [
+        f"# Run `{run_id}`",
+        "",
+        f"Plan: `{run['plan_path']}`"
+        + (f", sweep member `{run['overrides']}`" if run["overrides"] not in ("{}", None) else ""),
+        f"State: {run['state']}, written {time.strftime('%Y-%m-%d %H:%M')}.",
+        "",
+    ]
+
+    lines += ["## Jobs", ""]
+    rows = []
+    for job in jobs:
+        duration = (job["ended"] - job["started"]) if job["started"] and job["ended"] else None
+        peak = f"{job['peak_memory'] / 2**30:.2f} GiB" if job["peak_memory"] else ""
+        rows.append(
+            [
+                job["id"],
+                job["kind"],
+                job["state"] + (" (reused)" if job["reused"] else ""),
+                _num(duration, 0) + " s" if duration else "",
+                peak,
+            ]
+        )
+    lines += _table(["job", "kind", "state", "duration", "peak memory"], rows) + [""]
+
+    videos = {}
+    for job in jobs:
+        if job["kind"] == "eval-video" and (result := _result(job)):
+            model_job = job["deps"][0]
+            videos[model_job] = (job, result)
+    lines += [
+        "## Stages",
+        "",
+        "Validation ELBO terms of each stage's model (held-out windows, teacher forcing), and "
+        "its predictions from the context frames (top row: ground truth; below: samples).",
+        "",
+    ]
+    rows, pictures = [], []
+    for job in jobs:
+        if job["kind"] not in ("train", "finetune") or not (result := _result(job)):
+            continue
+        video = videos.get(job["id"], (None, {}))[1]
+        rows.append(
+            [
+                job["id"],
+                str(result.get("steps")),
+                _num(result.get("val_loss"), 4),
+                _num(result.get("val_psnr"), 2),
+                _num(video.get("psnr"), 2),
+                _num(video.get("ssim"), 3),
+                _num(result.get("seconds"), 0),
+            ]
+        )
+        grid = Path(videos[job["id"]][0]["work_dir"]) / "predictions.png" if job["id"] in videos else None
+        if grid is not None and grid.is_file():
+            pictures += [f"**{job['id']}**", "", f"![{job['id']} predictions]({_link(grid, run_dir)})", ""]
+    lines += _table(
+        [
+            "stage",
+            "steps",
+            "val loss",
+            "val PSNR (teacher forced)",
+            "PSNR (rollout, best of N)",
+            "SSIM",
+            "seconds",
+        ],
+        rows,
+    )
+    lines += ["", *pictures]
+
+    plans = [(j, r) for j in jobs if j["kind"] == "eval-plan" and (r := _result(j))]
+    if plans:
+        lines += [
+            "## Planning",
+            "",
+            "Visual-foresight planning (random shooting, the paper's appendix B.2) on the tasks; "
+            "success: every moved object within tolerance of its goal.",
+            "",
+        ]
+        rows = []
+        for job, result in plans:
+            rows.append(
+                [
+                    job["id"].rsplit("-", 1)[-1],
+                    f"{_num(result.get('success_rate'), 2)} ± {_num(result.get('stderr'), 2)}",
+                    str(result.get("trials")),
+                    _num(result.get("mean_final_distance"), 3),
+                    _num(result.get("replan_seconds"), 2),
+                ]
+            )
+        lines += _table(
+            ["model", "success rate", "trials", "mean final distance (m)", "s per re-plan"], rows
+        ) + [""]
+        for job, _ in plans:
+            videos_dir = Path(job["work_dir"]) / "record"
+            for mp4 in sorted(videos_dir.glob("*.mp4"))[:2]:
+                lines.append(f"- [{job['id']}: {mp4.name}]({_link(mp4, run_dir)})")
+        lines.append("")
+
+    lines += [
+        "## Memory",
+        "",
+        "Each stage's measured peak beside the profiler's estimate for the same configuration "
+        "(`ghvae memory RUN`).",
+        "",
+    ]
+    lines += memory_section(run_dir, run_dir) + [""]
+    path = run_dir / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def report_command(args: argparse.Namespace) -> int:
+    path = build_report(args.run, args.runs_dir)
+    print(f"report: {path}")
+    if args.out is not None:
+        from ghvae.fileio import atomic_write_json
+
+        atomic_write_json(args.out, {"report": str(path)})
+    return 0

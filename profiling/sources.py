@@ -1,0 +1,226 @@
+"""What to profile when it is not a preset: a plan's model and data, or a run's finished stages.
+
+Plans are read tolerantly (only `model:`, `dataset:` and `stages:` keys the profiler needs), with the
+meaning `orchestrator.plan.model_config` gives them, so a plan profiles as the orchestrator trains it
+without this package depending on the orchestrator. A run directory holds one directory per stage job
+with `result.json` (the measured peak), `stage.yaml` (the StageConfig) and `model/manifest.json`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from ghvae.config import ModelConfig, load_model_config
+from ghvae.errors import GhvaeError
+from ghvae.model import StepOptions
+from profiling.step import PAPER_CONDITIONS, Conditions, StepProfile, Variant, profile_step
+
+GB = 1e9
+
+
+@dataclass(frozen=True)
+class PlanTarget:
+    """A plan's model (at its full K) and the conditions its greedy stages train under."""
+
+    preset: str
+    config: ModelConfig
+    conditions: Conditions
+    sweep_ignored: bool
+
+
+def _mapping(value: Any, where: str) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise GhvaeError(f"{where} must be a mapping, got {type(value).__name__}")
+    return value
+
+
+def read_plan(path: Path) -> PlanTarget:
+    """The model and conditions of a plan file; keys the profiler does not need are ignored."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise GhvaeError(f"{path}: not valid YAML: {error}") from None
+    if not isinstance(raw, dict):
+        raise GhvaeError(f"{path}: a plan must be a mapping at the top level")
+    model = _mapping(raw.get("model"), f"{path}: model")
+    dataset = _mapping(raw.get("dataset"), f"{path}: dataset")
+    stages = _mapping(raw.get("stages"), f"{path}: stages")
+    overrides = dict(_mapping(model.get("overrides"), f"{path}: model.overrides"))
+    if "resolution" in dataset:
+        overrides["resolution"] = dataset["resolution"]
+    if model.get("prior") is not None:
+        overrides["prior"] = model["prior"]
+    if model.get("action_conditioned") is False:
+        overrides["action_dim"] = 0
+    preset = model.get("preset", "demo")  # the orchestrator's defaults (orchestrator.plan.ModelSpec)
+    modules = model.get("modules", 3)
+    if not isinstance(modules, int) or isinstance(modules, bool):
+        raise GhvaeError(f"{path}: model.modules must be an integer K, got {modules!r}")
+    try:
+        config = load_model_config(str(preset), overrides, num_modules=modules)
+    except GhvaeError as error:
+        raise GhvaeError(f"{path}: model: {error}") from None
+    per_module = _mapping(stages.get("per_module"), f"{path}: stages.per_module")
+    top = {**stages, **_mapping(per_module.get(modules, per_module.get(str(modules))), "per_module")}
+    conditions = Conditions(
+        batch_size=int(top.get("batch_size", PAPER_CONDITIONS.batch_size)),
+        context=int(dataset.get("context", PAPER_CONDITIONS.context)),
+        horizon=int(dataset.get("horizon", PAPER_CONDITIONS.horizon)),
+    )
+    return PlanTarget(str(preset), config, conditions, sweep_ignored=bool(raw.get("sweep")))
+
+
+# -- a run's stages ------------------------------------------------------------------------------------
+@dataclass
+class StageRecord:
+    """One finished stage of a run: what it measured, and how it was configured."""
+
+    directory: Path
+    mode: str
+    stage: int
+    measured_bytes: int
+    measured_source: str
+    config: ModelConfig
+    batch_size: int | None
+    context: int | None
+    horizon: int | None
+    cached: bool
+    options: StepOptions
+    world_size: int
+
+
+def _stage_options(options: dict[str, Any]) -> StepOptions:
+    options = dict(options or {})
+    if options.get("frozen_dtype") is not None:
+        options["frozen_dtype"] = getattr(torch, options["frozen_dtype"])
+    try:
+        return StepOptions(**options)
+    except TypeError as error:
+        raise GhvaeError(f"stage options {options}: {error}") from None
+
+
+def find_stages(run_dir: Path) -> list[StageRecord]:
+    """Every stage under `run_dir` whose result.json records a peak (other jobs' results are skipped)."""
+    run_dir = Path(run_dir)
+    records = []
+    run_json = run_dir / "run.json"
+    if run_json.is_file():  # an orchestrator run: its jobs' directories live in the shared work area
+        jobs = json.loads(run_json.read_text()).get("jobs", {})
+        results = [Path(d) / "result.json" for d in jobs.values() if (Path(d) / "result.json").is_file()]
+    else:
+        results = sorted(run_dir.glob("**/result.json"))
+    for result_path in results:
+        try:
+            result = json.loads(result_path.read_text())
+        except json.JSONDecodeError as error:
+            raise GhvaeError(f"{result_path}: not valid JSON: {error}") from None
+        if not isinstance(result, dict) or not {"mode", "stage", "peak_memory_bytes"} <= set(result):
+            continue
+        stage_dir = result_path.parent
+        manifest_path = stage_dir / "model" / "manifest.json"
+        if not manifest_path.is_file():
+            raise GhvaeError(f"{stage_dir}: result.json without model/manifest.json; the stage is incomplete")
+        config = ModelConfig.from_dict(json.loads(manifest_path.read_text())["config"])
+        stage_yaml = stage_dir / "stage.yaml"
+        spec: dict[str, Any] = {}
+        if stage_yaml.is_file():
+            spec = _mapping(yaml.safe_load(stage_yaml.read_text()), str(stage_yaml))
+        data = _mapping(spec.get("data"), f"{stage_yaml}: data")
+        records.append(
+            StageRecord(
+                directory=stage_dir,
+                mode=str(result["mode"]),
+                stage=int(result["stage"]),
+                measured_bytes=int(result["peak_memory_bytes"]),
+                measured_source=str(result.get("peak_memory_source", "unknown")),
+                config=config,
+                batch_size=spec.get("batch_size"),
+                context=data.get("context"),
+                horizon=data.get("horizon"),
+                cached=bool(spec.get("feature_cache")),
+                options=_stage_options(spec.get("options") or {}),
+                world_size=int(result.get("world_size", 1)),
+            )
+        )
+    if not records:
+        raise GhvaeError(f"{run_dir}: no finished stage (no result.json with a measured peak) under it")
+    return records
+
+
+def estimate_stage(record: StageRecord, defaults: Conditions = PAPER_CONDITIONS) -> StepProfile:
+    """The estimate for a stage's own configuration, on the device it measured on.
+
+    A CUDA stage is estimated as `ghvae.train` runs it there: with bfloat16 autocast.
+    """
+    cuda = record.measured_source == "cuda_allocator"
+    conditions = replace(
+        defaults,
+        batch_size=record.batch_size or defaults.batch_size,
+        context=record.context or defaults.context,
+        horizon=record.horizon or defaults.horizon,
+        device="cuda" if cuda else "cpu",
+        autocast=torch.bfloat16 if cuda else None,
+    )
+    variant = Variant(
+        name=f"{record.mode}-stage-{record.stage}",
+        mode=record.mode,
+        cache=record.cached and record.mode == "greedy",
+        options=record.options,
+        label=f"{record.mode} stage {record.stage}",
+    )
+    return profile_step(record.config, variant, conditions, "estimate")
+
+
+def format_stages(records: list[StageRecord], estimates: list[StepProfile]) -> str:
+    lines = [
+        "estimated vs measured peak memory of each stage (GB = 1e9 bytes)",
+        f"{'stage':<28} {'mode':<6} {'K':>2} {'batch':>5} {'device':<5} {'estimate':>9} {'measured':>9} "
+        f"{'est/meas':>8}  measured by",
+    ]
+    lines.append("-" * len(lines[-1]))
+    for record, estimate in zip(records, estimates, strict=True):
+        ratio = estimate.peak_bytes / record.measured_bytes if record.measured_bytes else float("nan")
+        lines.append(
+            f"{record.directory.name[:28]:<28} {record.mode:<6} {record.stage:>2} "
+            f"{record.batch_size or '-':>5} {estimate.device:<5} {estimate.peak_bytes / GB:>9.3f} "
+            f"{record.measured_bytes / GB:>9.3f} {ratio:>8.2f}  {record.measured_source}"
+            + (f" (rank 0 of {record.world_size})" if record.world_size > 1 else "")
+        )
+    if any(r.measured_source == "process_rss" for r in records):
+        lines.append("")
+        lines.append(
+            "process_rss is the stage process's resident-set peak on CPU: it includes the interpreter, the "
+            "libraries and the data, which no tensor accounts for, so only CUDA allocator peaks compare "
+            "one to one with the estimate."
+        )
+    if any(r.world_size > 1 for r in records):
+        lines.append(
+            "Under DDP each rank also holds a flat copy of the gradients while they are averaged; the "
+            "estimate is of one process."
+        )
+    return "\n".join(lines)
+
+
+def stage_dict(record: StageRecord, estimate: StepProfile) -> dict[str, Any]:
+    return {
+        "directory": str(record.directory),
+        "mode": record.mode,
+        "modules": record.stage,
+        "batch_size": record.batch_size,
+        "device": estimate.device,
+        "estimate_gb": estimate.peak_bytes / GB,
+        "measured_gb": record.measured_bytes / GB,
+        "measured_source": record.measured_source,
+        "params": estimate.params,
+        "breakdown_gb": {k: v / GB for k, v in estimate.breakdown.items()},
+        "peak_phase": estimate.peak_phase,
+    }

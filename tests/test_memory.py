@@ -1,0 +1,235 @@
+"""The memory profiler: the tracker by hand, estimate vs measure, greedy breakdowns, the CLI, runs."""
+
+from __future__ import annotations
+
+import json
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from torch import nn
+from torch._subclasses.fake_tensor import FakeTensorMode
+
+from ghvae.config import load_model_config
+from ghvae.train import StageConfig, train_stage
+from ghvae_cli.main import main
+from profiling.report import PAPER_SAVED_PCT, build_rows, saved_pct
+from profiling.step import Conditions, profile_step
+from profiling.tracker import StorageTracker, saved_tensor_tagger, tag_all
+
+F32 = 4
+TINY = Conditions(batch_size=2, context=2, horizon=3)
+
+
+def _mlp(dims: tuple[int, ...]) -> nn.Sequential:
+    return nn.Sequential(*[nn.Linear(a, b) for a, b in zip(dims, dims[1:], strict=False)])
+
+
+@pytest.mark.parametrize("fake", [False, True], ids=["real", "fake"])
+def test_tracker_peak_of_linear_layers_equals_the_hand_computation(fake: bool) -> None:
+    batch, dims = 8, (32, 64, 128, 16)
+    with ExitStack() as stack:
+        if fake:
+            stack.enter_context(FakeTensorMode())
+        net, x = _mlp(dims), torch.randn(batch, dims[0])
+        params = sum(p.numel() for p in net.parameters()) * F32
+        x_bytes = x.numel() * F32
+        a1, a2, a3 = (batch * d * F32 for d in dims[1:])
+
+        # Inference: a layer's output is allocated while its input is alive, and x is held by the caller.
+        tracker = StorageTracker()
+        with tracker, torch.no_grad():
+            tag_all(tracker, net.parameters(), "params_trainable")
+            tracker.track(x, "inputs")
+            y = net(x)
+        assert tracker.peak.bytes == params + x_bytes + max(a1, a1 + a2, a2 + a3)
+        assert tracker.current == params + x_bytes + a3  # y stays, a1 and a2 were freed
+        del y
+
+        # A training step as stage_step runs it: last step's gradients live through the forward pass.
+        for p in net.parameters():
+            p.grad = torch.zeros_like(p)
+        tracker = StorageTracker()
+        with tracker:
+            tag_all(tracker, net.parameters(), "params_trainable")
+            tag_all(tracker, (p.grad for p in net.parameters()), "gradients")
+            tracker.track(x, "inputs")
+            tracker.phase = "forward"
+            with saved_tensor_tagger(tracker):
+                loss = net(x).sum()
+                net.zero_grad(set_to_none=True)
+                loss.backward()
+        # Peak: the scalar loss is allocated while the last output is alive; layers 2 and 3 saved their inputs.
+        assert tracker.peak.bytes == 2 * params + x_bytes + a1 + a2 + a3 + F32
+        assert tracker.peak.phase == "forward"
+        assert tracker.breakdown() == {
+            "params_trainable": params,
+            "params_frozen": 0,
+            "gradients": params,
+            "optimizer": 0,
+            "inputs": x_bytes,
+            "activations": a1 + a2,
+            "temporaries": a3 + F32,
+        }
+
+
+@pytest.mark.parametrize("variant", ["e2e", "greedy", "greedy_all"])
+def test_estimate_equals_measure_on_cpu(variant: str) -> None:
+    config = load_model_config("tiny", num_modules=3)
+    estimate = profile_step(config, variant, TINY, "estimate")
+    measure = profile_step(config, variant, TINY, "measure")
+    assert measure.source == estimate.source == "storage_tracker"
+    assert estimate.peak_bytes > 1e6
+    assert abs(estimate.peak_bytes - measure.peak_bytes) <= 0.02 * measure.peak_bytes
+    for name, value in measure.breakdown.items():
+        assert abs(estimate.breakdown[name] - value) <= 0.02 * measure.peak_bytes, name
+    # The cheap warm-up (zero gradients, one optimizer step) leaves what a real first step leaves.
+    real_first_step = profile_step(config, variant, TINY, "estimate", real_warmup=True)
+    assert real_first_step.peak_bytes == estimate.peak_bytes
+    assert real_first_step.breakdown == estimate.breakdown
+
+
+def test_greedy_peak_holds_no_gradients_or_optimizer_state_for_frozen_modules() -> None:
+    config = load_model_config("tiny", num_modules=3)
+    greedy = profile_step(config, "greedy", TINY)
+    e2e = profile_step(config, "e2e", TINY)
+    trainable = greedy.trainable_param_bytes
+    assert greedy.frozen_grad_bytes == greedy.frozen_optimizer_bytes == 0
+    assert greedy.breakdown["params_trainable"] == trainable
+    buffers = 2 * 4 * F32  # the action normalisation's mean and std, which take no gradient either
+    assert greedy.breakdown["params_frozen"] == greedy.frozen_param_bytes + buffers > buffers
+    # Gradients are freed before the forward pass, so whatever gradients are alive at the peak are module 3's.
+    assert greedy.breakdown["gradients"] <= trainable
+    steps = greedy.extra["trainable_tensors"] * F32  # AdamW's step counters, one float each
+    assert greedy.breakdown["optimizer"] == 2 * trainable + steps
+    assert trainable < e2e.trainable_param_bytes
+    assert e2e.breakdown["gradients"] <= e2e.trainable_param_bytes == e2e.breakdown["params_trainable"]
+    assert e2e.breakdown["params_frozen"] == buffers
+    assert greedy.peak_bytes < e2e.peak_bytes
+
+
+def test_feature_cache_drops_the_frozen_encoders_and_bf16_halves_the_frozen_bytes() -> None:
+    config = load_model_config("tiny", num_modules=3)
+    greedy = profile_step(config, "greedy", TINY)
+    cached = profile_step(config, "greedy_cache", TINY)
+    bf16 = profile_step(config, "greedy_bf16", TINY)
+    assert cached.params < greedy.params
+    assert cached.breakdown["params_frozen"] < greedy.breakdown["params_frozen"]
+    assert cached.breakdown["inputs"] > greedy.breakdown["inputs"]  # the features of levels 1 and 2
+    assert abs(2 * bf16.frozen_param_bytes - greedy.frozen_param_bytes) <= 64  # buffers stay fp32
+
+
+def test_paper_preset_saves_at_least_the_papers_share() -> None:
+    configs = {k: load_model_config("paper", num_modules=k) for k in (2, 6)}
+    rows = build_rows(configs, ["e2e", "greedy", "greedy_all"], jobs=1)
+    for row in rows:
+        assert saved_pct(row.peak("e2e"), row.peak("greedy")) >= PAPER_SAVED_PCT[row.modules]
+    six = rows[-1]
+    assert 550e6 < six.params < 650e6
+    assert saved_pct(six.peak("e2e"), six.peak("greedy_all")) >= 80.0
+    assert six.peak("e2e") > 8e9  # the profiled model is the real one, yet nothing was allocated
+
+
+def test_cli_json_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plot = tmp_path / "memory.png"
+    argv = ["memory", "--preset", "tiny", "--modules", "1-2", "--resolution", "32", "--horizon", "3"]
+    assert main([*argv, "--json", "--jobs", "1", "--plot", str(plot)]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["modules"] for r in rows] == [1, 2]
+    for row in rows:
+        for key in ("params", "e2e_gb", "greedy_gb", "saved_pct", "e2e_breakdown_gb", "greedy_breakdown_gb"):
+            assert key in row
+        assert set(row["variants"]) == {
+            "e2e",
+            "e2e_ckpt",
+            "greedy",
+            "greedy_cache",
+            "greedy_bf16",
+            "greedy_ckpt",
+            "greedy_all",
+        }
+        assert row["paper"]["saved_pct"] == PAPER_SAVED_PCT[row["modules"]]
+    assert rows[0]["saved_pct"] == 0.0 and rows[0]["variants"]["greedy_all"]["same_as"] == "e2e"
+    assert rows[1]["greedy_gb"] < rows[1]["e2e_gb"]
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main([*argv, "--variants", "e2e,greedy", "--jobs", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "paper e2e" in text and "where the bytes go" in text and "forward" in text
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--preset", "huge"], "unknown preset"),
+        (["--preset", "tiny", "--modules", "0-3"], "outside 1..4"),
+        (["--preset", "paper", "--modules", "7"], "outside 1..6"),
+        (["--preset", "tiny", "--modules", "3-1"], "backwards"),
+        (["--preset", "tiny", "--modules", "one"], "expected K"),
+        (["--preset", "tiny", "--variants", "greedy,fast"], "unknown variant"),
+        (["--preset", "tiny", "--batch", "0"], "batch size"),
+        (["no/such/plan.yaml"], "no such plan"),
+    ],
+)
+def test_cli_refuses_bad_input(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["memory", *argv, "--jobs", "1"]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_cli_reads_a_plan(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(
+        yaml.safe_dump(
+            {
+                "name": "p",
+                "dataset": {"synthetic": {"episodes": 4}, "resolution": 32, "context": 2, "horizon": 3},
+                "model": {"preset": "tiny", "modules": 2, "overrides": {"beta": 0.01}},
+                "stages": {"batch_size": 2, "steps": 5},
+                "resources": {"backend": "local"},
+            }
+        )
+    )
+    assert main(["memory", str(plan), "--json", "--variants", "e2e,greedy", "--jobs", "1"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["modules"] for r in rows] == [1, 2]
+    expected = profile_step(load_model_config("tiny", num_modules=2), "greedy", TINY)
+    assert rows[1]["greedy_gb"] == expected.peak_bytes / 1e9  # batch 2, horizon 3, 32x32 from the plan
+
+
+def test_run_directory_sets_estimates_beside_measured_peaks(
+    tmp_path: Path, synthetic_data: dict, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    init = None
+    for k in (1, 2):
+        work = run / "work" / f"train-{k}"
+        config = StageConfig(
+            output=str(work),
+            model=load_model_config("tiny", num_modules=k).to_dict(),
+            data=synthetic_data,
+            init=init,
+            steps=1,
+            batch_size=3,
+            val_batches=1,
+            device="cpu",
+        )
+        result = train_stage(config)
+        init = result["model"]
+        stage_yaml = {k: v for k, v in vars(config).items()}
+        (work / "stage.yaml").write_text(yaml.safe_dump(stage_yaml))
+    (run / "work" / "prepare").mkdir()
+    (run / "work" / "prepare" / "result.json").write_text(json.dumps({"windows": 10}))  # not a stage
+    assert main(["memory", str(run), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [(r["mode"], r["modules"], r["batch_size"]) for r in rows] == [("greedy", 1, 3), ("greedy", 2, 3)]
+    for row in rows:
+        assert row["measured_source"] == "process_rss" and row["measured_gb"] > 0
+        assert 0 < row["estimate_gb"] < row["measured_gb"]  # RSS holds the interpreter and libraries too
+    stage_two = load_model_config("tiny", num_modules=2)
+    conditions = Conditions(
+        batch_size=3, context=synthetic_data["context"], horizon=synthetic_data["horizon"]
+    )
+    assert rows[1]["estimate_gb"] == profile_step(stage_two, "greedy", conditions).peak_bytes / 1e9
+    assert main(["memory", str(run)]) == 0
+    assert "est/meas" in capsys.readouterr().out
