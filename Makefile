@@ -11,7 +11,7 @@ setup:
 	$(UV) sync --frozen
 
 demo: setup
-	$(UV) run ghvae demo
+	$(UV) run ghvae submit jobs/demo.yaml
 
 test: setup
 	$(UV) run pytest -q

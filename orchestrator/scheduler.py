@@ -60,7 +60,12 @@ def create_runs(plan_path: Path, runs_dir: Path, backend: str | None = None) -> 
         jobs = expand(plan)
         run_id = f"{plan.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
         if plan.report:
-            report = Job("report", "report", {"run": run_id, "runs_dir": str(Path(runs_dir).resolve())}, deps=[j.id for j in jobs])
+            report = Job(
+                "report",
+                "report",
+                {"run": run_id, "runs_dir": str(Path(runs_dir).resolve())},
+                deps=[j.id for j in jobs],
+            )
             report.compute_key([j.key for j in jobs])
             jobs.append(report)
         chosen = backend or plan.resources.backend
@@ -330,32 +335,48 @@ class Scheduler:
                 self.say(f"[{running.run_id}] {running.job['id']}: {shown}")
 
 
+def dataset_argument(data: dict[str, Any]) -> str:
+    """The `--dataset` of `ghvae eval video` for a stage's data spec."""
+    if data["kind"] == "synthetic":
+        fields = {k: data[k] for k in ("episodes", "episode_length", "seed") if k in data}
+        return "synthetic:" + ",".join(f"{k}={v}" for k, v in fields.items())
+    return str(data["source"])
+
+
 def command_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
     """Evaluations and the report run as their own `ghvae` commands (they write result.json via --out)."""
     out = ["--out", str(work / "result.json")]
+    ghvae = [sys.executable, "-m", "ghvae_cli.main"]
     if kind == "report":
-        return [sys.executable, "-m", "ghvae_cli.main", "report", spec["run"], "--runs-dir", spec["runs_dir"], *out]
-    base = [sys.executable, "-m", "ghvae_cli.main", "eval"]
+        return [*ghvae, "report", spec["run"], "--runs-dir", spec["runs_dir"], *out]
     if kind == "eval-video":
-        return [
-            *base,
+        data = spec["data"]
+        argv = [
+            *ghvae,
+            "eval",
             "video",
             spec["checkpoint"],
-            "--data-spec",
-            json.dumps(spec["data"]),
+            "--dataset",
+            dataset_argument(data),
             "--samples",
             str(spec["samples"]),
             "--windows",
             str(spec["windows"]),
+            "--horizon",
+            str(data["horizon"]),
+            "--context",
+            str(data["context"]),
             "--seed",
             str(spec["seed"]),
-            "--grid",
-            str(work / "predictions.png"),
+            "--grid-dir",
+            str(work),
             *out,
         ]
+        return argv + (["--image-key", data["image_key"]] if data.get("image_key") else [])
     model = ["--model", spec["model"]] if spec["model"] in ("oracle", "random") else [spec["model"]]
-    return [
-        *base,
+    argv = [
+        *ghvae,
+        "eval",
         "plan",
         *model,
         "--env",
@@ -372,6 +393,9 @@ def command_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
         str(work / "record"),
         *out,
     ]
+    if spec["model"] in ("oracle", "random") and spec.get("action_stats"):
+        argv += ["--action-stats", spec["action_stats"]]  # the training data's action distribution
+    return argv
 
 
 def last_metrics(work: Path) -> dict[str, Any] | None:

@@ -207,7 +207,14 @@ def read_columns(layout: LeRobotLayout, keys: list[str]) -> dict[str, np.ndarray
     names = list(dict.fromkeys(["index", *keys]))
     table = pa.concat_tables([pq.read_table(path, columns=names) for path in layout.data_files()])
     order = np.argsort(_to_numpy(table.column("index")), kind="stable")
-    return {key: _to_numpy(table.column(key))[order] for key in keys}
+    out = {}
+    for key in keys:
+        values = _to_numpy(table.column(key))[order]
+        shape = layout.features.get(key, {}).get("shape")
+        if shape is not None and list(shape) == [1] and values.ndim == 1:
+            values = values[:, None]  # lerobot stores a one-wide feature as a plain column
+        out[key] = values
+    return out
 
 
 def read_column(source: LeRobotLayout | str | Path, key: str) -> np.ndarray:

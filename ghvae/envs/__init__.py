@@ -9,9 +9,9 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from ghvae.envs.base import EnvError, SimEnv
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported, or headless rendering fails
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from ghvae.envs.base import EnvError, SimEnv  # noqa: E402
 
 __all__ = ["ENV_NAMES", "EnvError", "SimEnv", "make_env"]
 

@@ -1,0 +1,543 @@
+"""Evaluation jobs: video metrics over held-out windows, and planning trials over goal tasks.
+
+Both take a checkpoint or a run (`resolve_checkpoint`), both predict through the model's one `predict`
+call, and both return a JSON-ready mapping of means with standard errors. Planning trials run in
+worker processes (spawned, each with its own environment and model) when there are cores to spare;
+each trial seeds its own generators from (seed, episode), so results do not depend on the split.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ghvae.errors import CheckpointError, GhvaeError
+from ghvae.planning.planners import PlannerConfig
+
+REFERENCES = ("oracle", "random")
+
+
+# -- which model ----------------------------------------------------------------------------------
+def resolve_checkpoint(path: str | Path) -> Path:
+    """CKPT (a directory with manifest.json) or RUN (a directory whose run.json names "final_model")."""
+    path = Path(path)
+    if (path / "manifest.json").is_file():
+        return path
+    run_file = path / "run.json"
+    if run_file.is_file():
+        try:
+            run = json.loads(run_file.read_text())
+        except json.JSONDecodeError as error:
+            raise GhvaeError(f"{run_file} is not valid JSON ({error}); the run record is corrupt") from None
+        final = run.get("final_model") if isinstance(run, dict) else None
+        if not final:
+            raise GhvaeError(
+                f'{run_file} has no "final_model": the run has not finished training; wait for it or '
+                "pass a stage's checkpoint directory (…/model) instead"
+            )
+        model = Path(final) if Path(final).is_absolute() else path / final
+        if not (model / "manifest.json").is_file():
+            raise CheckpointError(f"{run_file} names final_model {final!r}, but {model} is not a checkpoint")
+        return model
+    if not path.exists():
+        raise GhvaeError(f"{path} does not exist: give a checkpoint directory or a run directory")
+    raise GhvaeError(
+        f"{path} is neither a checkpoint (no manifest.json) nor a run (no run.json); give a stage's "
+        "model/ directory or a run directory"
+    )
+
+
+def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any], Path]:
+    from ghvae.checkpoint import load_model
+
+    resolved = resolve_checkpoint(path)
+    model, manifest = load_model(resolved)
+    if not hasattr(model, "predict"):
+        raise GhvaeError(f"{resolved} holds a {type(model).__name__}, which has no predict call")
+    return model, manifest, resolved
+
+
+def checkpoint_context(manifest: dict[str, Any], override: int | None) -> int:
+    """The number of context frames: as asked, else as recorded by training, else 2 (the default)."""
+    if override is not None:
+        return int(override)
+    info = manifest.get("info", {}) or {}
+    return int(info.get("context", 2))
+
+
+def model_label(model: str) -> str:
+    """A short name for progress and summaries: the reference, or the checkpoint's directory (run/stage)."""
+    if model in REFERENCES:
+        return model
+    path = Path(model)
+    return f"{path.parent.name}/{path.name}" if path.name == "model" and path.parent.name else path.name
+
+
+def stderr_of_rate(successes: int, n: int) -> float:
+    """Binomial standard error sqrt(p (1 - p) / n)."""
+    if n == 0:
+        return float("nan")
+    p = successes / n
+    return math.sqrt(p * (1 - p) / n)
+
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+# -- planning -------------------------------------------------------------------------------------
+@dataclass
+class PlanSpec:
+    """Everything a worker needs to build its controller and run trials (plain data: it is pickled)."""
+
+    model: str  # a checkpoint path, or "oracle" / "random"
+    env: str
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    seed: int = 0
+    max_steps: int = 50
+    tolerance: float = 0.03
+    context: int | None = None  # checkpoint models: context frames (default: from training, else 2)
+    resolution: int | None = None  # references: the planning resolution (default: the goal images')
+    action_stats: dict[str, list[float]] | None = None  # references: {"mean", "std"} of the training data
+    record_dir: str | None = None
+    threads: int = 1
+    goal: str = "stored"  # "stored": the dataset's last frame; "render": re-rendered from its physics state
+
+    def describe(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["planner"] = self.planner.to_dict()
+        return out
+
+
+class _Worker:
+    """A worker's controllers and environments, made once per environment configuration."""
+
+    def __init__(self, spec: PlanSpec) -> None:
+        self.spec = spec
+        self.model = None
+        self.manifest: dict[str, Any] = {}
+        if spec.model not in REFERENCES:
+            self.model, self.manifest, _ = load_checkpoint(spec.model)
+        self._built: dict[str, tuple[Any, Any]] = {}
+
+    def planning_resolution(self, task: Any) -> int:
+        if self.model is not None:
+            return int(self.model.config.resolution)
+        if self.spec.resolution is not None:
+            return int(self.spec.resolution)
+        return int(np.asarray(task.goal_image).shape[0])
+
+    def build(self, task: Any) -> tuple[Any, Any]:
+        from ghvae.envs import make_env
+        from ghvae.planning.actions import (
+            distribution_from_model,
+            distribution_from_stats,
+            uniform_distribution,
+        )
+        from ghvae.planning.models import (
+            CheckpointPredictor,
+            ForesightController,
+            RandomController,
+            SimulatorOracle,
+        )
+
+        spec = self.spec
+        resolution = self.planning_resolution(task)
+        kwargs = {k: v for k, v in dict(task.env_kwargs or {}).items() if k not in ("resolution", "seed")}
+        key = json.dumps([task.env, kwargs, resolution], sort_keys=True, default=str)
+        if key in self._built:
+            return self._built[key]
+        env = make_env(task.env, resolution=resolution, seed=spec.seed, **kwargs)
+        if self.model is not None:
+            distribution = distribution_from_model(self.model, env)
+        elif spec.action_stats is not None:
+            distribution = distribution_from_stats(
+                spec.action_stats["mean"],
+                spec.action_stats["std"],
+                env.action_low,
+                env.action_high,
+                action_names=env.action_names,
+                source="dataset",
+            )
+        else:
+            distribution = uniform_distribution(
+                env.action_low, env.action_high, action_names=env.action_names
+            )
+        if spec.model == "random":
+            controller: Any = RandomController(spec.planner.horizon, distribution, resolution)
+        elif spec.model == "oracle":
+            sim = make_env(task.env, resolution=resolution, seed=spec.seed, **kwargs)
+            controller = ForesightController("oracle", SimulatorOracle(sim), spec.planner, distribution)
+        else:
+            context = checkpoint_context(self.manifest, spec.context)
+            predictor = CheckpointPredictor(self.model, context)
+            controller = ForesightController(spec.model, predictor, spec.planner, distribution)
+        self._built[key] = (controller, env)
+        return controller, env
+
+    def run(self, index: int, task: Any, seed: int) -> dict[str, Any]:
+        from ghvae.planning.trial import run_trial
+
+        controller, env = self.build(task)
+        record = self.spec.record_dir is not None
+        result, frames = run_trial(
+            task,
+            controller,
+            env,
+            seed=seed,
+            max_steps=self.spec.max_steps,
+            tolerance=self.spec.tolerance,
+            keep_frames=record,
+            goal_source=self.spec.goal,
+        )
+        if record and frames is not None:
+            result.record = write_trial_record(Path(self.spec.record_dir), index, task, result, frames, env)
+        out = result.to_dict()
+        out["trial"] = index
+        out["distribution"] = controller.distribution.to_dict()
+        return out
+
+    def close(self) -> None:
+        for controller, env in self._built.values():
+            controller.close()
+            env.close()
+        self._built.clear()
+
+
+def write_trial_record(
+    directory: Path, index: int, task: Any, result: Any, frames: Any, env: Any
+) -> dict[str, str]:
+    """trial-NNN-epE.mp4 ([executed | goal | predicted]) and .mcap (through ghvae.data.mcap_io)."""
+    from ghvae.planning.trial import write_trial_mp4
+
+    stem = directory / f"trial-{index:03d}-ep{int(task.episode_index)}"
+    write_trial_mp4(stem.with_suffix(".mp4"), frames, fps=float(getattr(env, "fps", 10.0)))
+    paths = {"mp4": str(stem.with_suffix(".mp4"))}
+    from ghvae.planning.record import write_trial_mcap
+
+    paths["mcap"] = str(write_trial_mcap(stem.with_suffix(".mcap"), task, result, frames, env))
+    return paths
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(spec: PlanSpec) -> None:
+    global _WORKER
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # one software-rasteriser thread per trial process
+    torch.set_num_threads(max(1, spec.threads))
+    _WORKER = _Worker(spec)
+
+
+def _run_in_worker(index: int, task: Any, seed: int) -> dict[str, Any]:
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.run(index, task, seed)
+
+
+def trial_schedule(tasks: Sequence[Any], trials: int | None, seed: int) -> list[tuple[int, Any, int]]:
+    """(trial index, task, seed): the tasks in order, cycled with the next seed when trials exceed them."""
+    if not tasks:
+        raise GhvaeError("no planning tasks: the task dataset holds no goal episode")
+    n = len(tasks) if trials is None else int(trials)
+    if n < 1:
+        raise GhvaeError(f"--trials must be at least 1, got {n}")
+    return [(i, tasks[i % len(tasks)], seed + i // len(tasks)) for i in range(n)]
+
+
+def aggregate_trials(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate ± binomial standard error, mean final distance ± s.e., mean seconds per re-plan."""
+    from ghvae.metrics import mean_and_stderr
+
+    n = len(results)
+    successes = sum(bool(r["success"]) for r in results)
+    final, final_se = mean_and_stderr([r["final_distance"] for r in results])
+    initial, _ = mean_and_stderr([r["initial_distance"] for r in results])
+    replans = [s for r in results for s in r["replan_seconds"]]
+    env_flags = [r["env_success"] for r in results if r["env_success"] is not None]
+    return {
+        "trials": n,
+        "successes": successes,
+        "success_rate": successes / n if n else float("nan"),
+        "stderr": stderr_of_rate(successes, n),
+        "mean_final_distance": final,
+        "final_distance_stderr": final_se,
+        "mean_initial_distance": initial,
+        "replan_seconds": float(np.mean(replans)) if replans else 0.0,
+        "replans": len(replans),
+        "env_success_rate": (sum(env_flags) / len(env_flags)) if env_flags else None,
+        "env_success_stderr": stderr_of_rate(sum(env_flags), len(env_flags)) if env_flags else None,
+    }
+
+
+def evaluate_planning(
+    spec: PlanSpec,
+    tasks: Sequence[Any],
+    *,
+    trials: int | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Run the trials (in parallel processes where cores allow) and aggregate them."""
+    from ghvae.progress import StepProgress
+
+    for task in tasks:
+        if task.env != spec.env:
+            raise GhvaeError(
+                f"the tasks were collected in {task.env!r} but --env is {spec.env!r}; pass --env {task.env}"
+            )
+    schedule = trial_schedule(tasks, trials, spec.seed)
+    cores = available_cores()
+    workers = max(1, min(len(schedule), cores if workers is None else int(workers)))
+    spec.threads = max(1, cores // workers)
+    if spec.record_dir is not None:
+        Path(spec.record_dir).mkdir(parents=True, exist_ok=True)
+    bar = StepProgress(
+        len(schedule), description=f"plan {model_label(spec.model)} on {spec.env}", enabled=progress
+    )
+    results: list[dict[str, Any]] = []
+    started = time.time()
+
+    def done(result: dict[str, Any]) -> None:
+        results.append(result)
+        if on_result is not None:
+            on_result(result)
+        rate = sum(r["success"] for r in results) / len(results)
+        bar.update(len(results), {"success": rate})
+
+    try:
+        if workers == 1:
+            threads = torch.get_num_threads()
+            torch.set_num_threads(spec.threads)
+            worker = _Worker(spec)
+            try:
+                for index, task, seed in schedule:
+                    done(worker.run(index, task, seed))
+            finally:
+                worker.close()
+                torch.set_num_threads(threads)
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            context = multiprocessing.get_context("spawn")  # MuJoCo GL and torch threads do not survive fork
+            with ProcessPoolExecutor(
+                workers, mp_context=context, initializer=_init_worker, initargs=(spec,)
+            ) as pool:
+                futures = [pool.submit(_run_in_worker, index, task, seed) for index, task, seed in schedule]
+                for future in as_completed(futures):
+                    done(future.result())
+    finally:
+        bar.close()
+    results.sort(key=lambda r: r["trial"])
+    summary = aggregate_trials(results)
+    return {
+        **summary,
+        "model": spec.model,
+        "env": spec.env,
+        "planner": spec.planner.to_dict(),
+        "seed": spec.seed,
+        "max_steps": spec.max_steps,
+        "tolerance": spec.tolerance,
+        "goal": spec.goal,
+        "workers": workers,
+        "seconds": time.time() - started,
+        "distribution": results[0]["distribution"] if results else None,
+        "results": [{k: v for k, v in r.items() if k != "distribution"} for r in results],
+    }
+
+
+# -- video metrics --------------------------------------------------------------------------------
+def window_indices(length: int, count: int | None) -> list[int]:
+    """`count` windows spread evenly over the split (all of them when count is None or larger)."""
+    if length == 0:
+        raise GhvaeError("the evaluation split has no windows: use a dataset with more (or longer) episodes")
+    if count is None or count >= length:
+        return list(range(length))
+    return sorted({int(round(x)) for x in np.linspace(0, length - 1, count)})
+
+
+def evaluate_video(
+    model: torch.nn.Module,
+    dataset: Any,
+    *,
+    context: int,
+    samples: int = 5,
+    windows: int | None = 64,
+    batch_size: int = 8,
+    seed: int = 0,
+    grid_path: Path | None = None,
+    gif_path: Path | None = None,
+    grid_windows: int = 4,
+    lpips: bool = True,
+    fvd: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Best-of-N PSNR and SSIM (LPIPS, FVD where available) over held-out windows, mean ± s.e.
+
+    Each window's context frames and the actions between them warm the model up; the N samples are
+    scored frame by frame against the ground truth and the best sample (by its mean over the horizon)
+    counts, as in SVG-style evaluation. FVD compares ground-truth clips with one sample per window.
+    """
+    from ghvae import metrics
+    from ghvae.progress import StepProgress
+
+    if samples < 1:
+        raise GhvaeError(f"--samples must be at least 1, got {samples}")
+    indices = window_indices(len(dataset), windows)
+    resolution = int(model.config.resolution)
+    lpips_status, fvd_status = metrics.lpips_status(), metrics.fvd_status()
+    lpips_metric = metrics.LPIPSMetric() if lpips and lpips_status.available else None
+    fvd_metric = metrics.FVDMetric() if fvd and fvd_status.available and len(indices) >= 2 else None
+
+    generator = torch.Generator().manual_seed(seed)
+    best_psnr, best_ssim, best_lpips = [], [], []
+    psnr_steps, ssim_steps = [], []
+    real_clips, fake_clips, grid_items = [], [], []
+    started = time.time()
+    bar = StepProgress(len(indices), description="video metrics", enabled=progress)
+    try:
+        for start in range(0, len(indices), batch_size):
+            items = [dataset[i] for i in indices[start : start + batch_size]]
+            frames = torch.stack([item["frames"] for item in items]).float() / 255.0
+            if frames.shape[-1] != resolution or frames.shape[-2] != resolution:
+                raise GhvaeError(
+                    f"dataset frames are {frames.shape[-2]}x{frames.shape[-1]} but the model predicts "
+                    f"{resolution}x{resolution}: open the dataset at resolution={resolution}"
+                )
+            length = frames.shape[1]
+            if length <= context:
+                raise GhvaeError(
+                    f"windows of {length} frames leave nothing to predict after {context} context frames"
+                )
+            actions = torch.stack([item["actions"] for item in items]).float()
+            use_actions = int(getattr(model.config, "action_dim", 0)) > 0
+            predicted = model.predict(
+                frames[:, :context],
+                actions[:, context - 1 :] if use_actions else None,
+                samples,
+                horizon=length - context,
+                context_actions=actions[:, : context - 1] if use_actions else None,
+                generator=generator,
+            )
+            truth = frames[:, context:]
+            for b in range(truth.shape[0]):
+                p_scores = metrics.frame_scores(predicted[b], truth[b], "psnr")
+                s_scores = metrics.frame_scores(predicted[b], truth[b], "ssim")
+                value, row = metrics.best_of_samples(p_scores)
+                best_psnr.append(value)
+                psnr_steps.append(row)
+                value, row = metrics.best_of_samples(s_scores)
+                best_ssim.append(value)
+                ssim_steps.append(row)
+                if lpips_metric is not None:
+                    s, t = predicted[b].shape[:2]
+                    d = lpips_metric(predicted[b].flatten(0, 1), truth[b].repeat(s, 1, 1, 1)).view(s, t)
+                    best_lpips.append(metrics.best_of_samples(d.numpy(), higher_is_better=False)[0])
+                if fvd_metric is not None:
+                    real_clips.append(frames[b])
+                    fake_clips.append(torch.cat([frames[b, :context], predicted[b, 0]]))
+                if len(grid_items) < grid_windows:
+                    grid_items.append((truth[b], predicted[b]))
+            bar.update(min(start + batch_size, len(indices)))
+    finally:
+        bar.close()
+
+    psnr_mean, psnr_se = metrics.mean_and_stderr(best_psnr)
+    ssim_mean, ssim_se = metrics.mean_and_stderr(best_ssim)
+    result: dict[str, Any] = {
+        "windows": len(best_psnr),
+        "samples": samples,
+        "context": context,
+        "horizon": int(grid_items[0][0].shape[0]) if grid_items else 0,
+        "psnr": psnr_mean,
+        "psnr_stderr": psnr_se,
+        "ssim": ssim_mean,
+        "ssim_stderr": ssim_se,
+        "psnr_per_step": np.mean(psnr_steps, axis=0).tolist(),
+        "ssim_per_step": np.mean(ssim_steps, axis=0).tolist(),
+        "lpips": None,
+        "lpips_stderr": None,
+        "fvd": None,
+        "messages": [],
+        "seconds": 0.0,
+    }
+    if lpips_metric is not None:
+        result["lpips"], result["lpips_stderr"] = metrics.mean_and_stderr(best_lpips)
+    else:
+        result["messages"].append(
+            lpips_status.message if not lpips_status.available else "LPIPS not asked for"
+        )
+    if fvd_metric is not None:
+        result["fvd"] = fvd_metric(torch.stack(real_clips), torch.stack(fake_clips))
+    elif not fvd_status.available:
+        result["messages"].append(fvd_status.message)
+    elif fvd:
+        result["messages"].append("FVD skipped: it needs at least 2 windows")
+    if grid_items and grid_path is not None:
+        result["grid"] = str(write_grid(Path(grid_path), grid_items))
+    if grid_items and gif_path is not None:
+        result["gif"] = str(write_gif(Path(gif_path), grid_items))
+    result["seconds"] = time.time() - started
+    return result
+
+
+def _stacked_grid(items: list[tuple[torch.Tensor, torch.Tensor]]) -> np.ndarray:
+    from ghvae.visualize import prediction_grid
+
+    grids = [prediction_grid(truth, samples) for truth, samples in items]
+    width = max(g.shape[1] for g in grids)
+    padded = [np.pad(g, ((0, 8), (0, width - g.shape[1]), (0, 0)), constant_values=255) for g in grids]
+    return np.concatenate(padded)[:-8]
+
+
+def write_grid(path: Path, items: list[tuple[torch.Tensor, torch.Tensor]]) -> Path:
+    """PNG: per window, a row of ground truth then a row per sample; columns are time steps."""
+    from ghvae.visualize import write_png
+
+    write_png(path, _stacked_grid(items))
+    return path
+
+
+def write_gif(path: Path, items: list[tuple[torch.Tensor, torch.Tensor]], fps: float = 4.0) -> Path:
+    """GIF: per window a row [truth | sample 1 | ... ], one GIF frame per predicted step."""
+    import cv2
+    import imageio.v3 as iio
+
+    from ghvae.fileio import atomic_write
+    from ghvae.visualize import to_uint8_image
+
+    steps = min(truth.shape[0] for truth, _ in items)
+    frames = []
+    for t in range(steps):
+        rows = []
+        for truth, samples in items:
+            tiles = [to_uint8_image(truth[t])] + [to_uint8_image(s[t]) for s in samples]
+            rows.append(
+                np.concatenate([np.pad(x, ((1, 1), (1, 1), (0, 0)), constant_values=255) for x in tiles], 1)
+            )
+        width = max(r.shape[1] for r in rows)
+        image = np.concatenate(
+            [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+        )
+        frames.append(cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST))
+
+    def write(tmp: Path) -> None:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+
+    atomic_write(path, write)
+    return path

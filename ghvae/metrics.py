@@ -1,0 +1,200 @@
+"""Video-prediction metrics: PSNR and SSIM (scikit-image), LPIPS and FVD when their weights are local.
+
+Nothing here downloads. LPIPS goes through the `lpips` package, whose AlexNet backbone torchvision loads
+from its hub cache; FVD uses the TorchScript I3D that the common PyTorch FVD implementations load
+(`i3d_torchscript.pt`, from StyleGAN-V / fvd-comparison). Each is used only when the weights are already on
+disk: `lpips_status()` / `fvd_status()` then say so, otherwise they give a message that says what file
+to put where. Frames are float in [0, 1], laid out [..., 3, H, W] as `predict` returns them.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ghvae.errors import GhvaeError
+
+I3D_FILE = "i3d_torchscript.pt"
+I3D_ENV = "GHVAE_I3D_TORCHSCRIPT"  # an explicit path to the I3D TorchScript file
+
+
+@dataclass(frozen=True)
+class Availability:
+    """Whether an optional metric can run here, and why not when it cannot."""
+
+    available: bool
+    message: str
+    path: str | None = None
+
+
+# -- PSNR and SSIM ------------------------------------------------------------------------------------
+def _as_hwc(frame: torch.Tensor | np.ndarray) -> np.ndarray:
+    array = frame.detach().cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)
+    array = array.astype(np.float64)
+    if array.ndim != 3 or array.shape[0] != 3:
+        raise GhvaeError(f"a frame must be [3, H, W], got shape {list(array.shape)}")
+    return np.clip(array.transpose(1, 2, 0), 0.0, 1.0)
+
+
+def psnr(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:
+    """PSNR in dB of one frame [3, H, W] in [0, 1]; identical frames give +inf, capped at 100 dB."""
+    from skimage.metrics import peak_signal_noise_ratio
+
+    a, b = _as_hwc(prediction), _as_hwc(target)
+    if np.array_equal(a, b):
+        return 100.0
+    return float(min(peak_signal_noise_ratio(b, a, data_range=1.0), 100.0))
+
+
+def ssim(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:
+    """SSIM of one frame [3, H, W] in [0, 1] (scikit-image, 7x7 window, channels averaged)."""
+    from skimage.metrics import structural_similarity
+
+    a, b = _as_hwc(prediction), _as_hwc(target)
+    win = min(7, *[s if s % 2 else s - 1 for s in a.shape[:2]])
+    return float(structural_similarity(b, a, data_range=1.0, channel_axis=-1, win_size=win))
+
+
+def frame_scores(samples: torch.Tensor, truth: torch.Tensor, metric: str = "psnr") -> np.ndarray:
+    """samples [S, T, 3, H, W], truth [T, 3, H, W] -> [S, T] per-frame scores."""
+    fn = {"psnr": psnr, "ssim": ssim}.get(metric)
+    if fn is None:
+        raise GhvaeError(f"unknown frame metric {metric!r}; choose psnr or ssim")
+    if samples.shape[1:] != truth.shape:
+        raise GhvaeError(
+            f"samples {list(samples.shape)} and ground truth {list(truth.shape)} do not line up: expected "
+            "samples [S, T, 3, H, W] against truth [T, 3, H, W]"
+        )
+    return np.array(
+        [[fn(samples[s, t], truth[t]) for t in range(truth.shape[0])] for s in range(samples.shape[0])]
+    )
+
+
+def best_of_samples(scores: np.ndarray, higher_is_better: bool = True) -> tuple[float, np.ndarray]:
+    """SVG-style best of N: the sample with the best mean over time; returns (its mean, its per-frame row)."""
+    means = scores.mean(axis=1)
+    best = int(np.argmax(means) if higher_is_better else np.argmin(means))
+    return float(means[best]), scores[best]
+
+
+def mean_and_stderr(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (sample std / sqrt(n)); stderr is 0 for a single value."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.size == 0:
+        return float("nan"), float("nan")
+    if array.size == 1:
+        return float(array[0]), 0.0
+    return float(array.mean()), float(array.std(ddof=1) / math.sqrt(array.size))
+
+
+# -- LPIPS --------------------------------------------------------------------------------------------
+def _hub_checkpoint(filename: str) -> Path:
+    return Path(torch.hub.get_dir()) / "checkpoints" / filename
+
+
+def lpips_status(net: str = "alex") -> Availability:
+    """LPIPS runs only when the `lpips` package is installed and its backbone weights are cached locally."""
+    if importlib.util.find_spec("lpips") is None:
+        return Availability(
+            False,
+            "LPIPS skipped: the `lpips` package is not installed (add it to the environment: uv add lpips)",
+        )
+    if net != "alex":
+        raise GhvaeError(f"LPIPS net {net!r} is not supported here; use 'alex' (the LPIPS default)")
+    from torchvision.models import AlexNet_Weights
+
+    file = _hub_checkpoint(Path(AlexNet_Weights.IMAGENET1K_V1.url).name)
+    if not file.is_file():
+        return Availability(
+            False,
+            f"LPIPS skipped: torchvision's AlexNet weights are not in the local hub cache ({file}); "
+            "copy alexnet-owt-7be5be79.pth there (nothing is downloaded)",
+        )
+    return Availability(True, f"LPIPS (alex) with {file}", str(file))
+
+
+class LPIPSMetric:
+    """LPIPS distance between frames in [0, 1] (lower is better); build only after `lpips_status()` is ok."""
+
+    def __init__(self, net: str = "alex") -> None:
+        status = lpips_status(net)
+        if not status.available:
+            raise GhvaeError(status.message)
+        import lpips
+
+        # The backbone file is in the hub cache, so torchvision reads it instead of downloading.
+        self.model = lpips.LPIPS(net=net, verbose=False).eval()
+
+    @torch.no_grad()
+    def __call__(self, prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """[N, 3, H, W] x [N, 3, H, W] in [0, 1] -> [N] distances."""
+        return self.model(prediction.float() * 2 - 1, target.float() * 2 - 1).flatten()
+
+
+# -- FVD ----------------------------------------------------------------------------------------------
+def fvd_status() -> Availability:
+    """FVD runs only when the I3D TorchScript file is on disk: $GHVAE_I3D_TORCHSCRIPT or the hub cache."""
+    explicit = os.environ.get(I3D_ENV)
+    candidates = [Path(explicit)] if explicit else [_hub_checkpoint(I3D_FILE)]
+    for file in candidates:
+        if file.is_file():
+            return Availability(True, f"FVD with the I3D TorchScript at {file}", str(file))
+    where = candidates[0]
+    return Availability(
+        False,
+        f"FVD skipped: the I3D TorchScript ({I3D_FILE}) is not at {where}; put it there or set {I3D_ENV} "
+        "to its path (nothing is downloaded)",
+    )
+
+
+def frechet_distance(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma2: np.ndarray) -> float:
+    """Fréchet distance between two Gaussians: |mu1 - mu2|^2 + Tr(S1 + S2 - 2 (S1 S2)^(1/2))."""
+    from scipy import linalg
+
+    diff = mu1 - mu2
+    covmean = linalg.sqrtm(sigma1 @ sigma2)
+    if not np.isfinite(covmean).all():  # near-singular product: regularise as in the FID reference code
+        offset = np.eye(sigma1.shape[0]) * 1e-6
+        covmean = linalg.sqrtm((sigma1 + offset) @ (sigma2 + offset))
+    covmean = np.real(covmean)
+    return float(diff @ diff + np.trace(sigma1) + np.trace(sigma2) - 2.0 * np.trace(covmean))
+
+
+def gaussian_stats(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    features = np.asarray(features, dtype=np.float64)
+    return features.mean(axis=0), np.cov(features, rowvar=False)
+
+
+class FVDMetric:
+    """FVD between two sets of videos [N, T, 3, H, W] in [0, 1] (lower is better).
+
+    The I3D TorchScript is called as the reference PyTorch FVD code calls it: videos [N, 3, T, H, W] in
+    [-1, 1], `resize=True` (to 224x224 inside), `return_features=True` (the 400-d logits layer inputs).
+    """
+
+    def __init__(self, path: str | None = None, batch_size: int = 8) -> None:
+        status = fvd_status() if path is None else Availability(Path(path).is_file(), f"I3D at {path}", path)
+        if not status.available:
+            raise GhvaeError(status.message if path is None else f"FVD: no I3D TorchScript at {path}")
+        self.detector = torch.jit.load(status.path, map_location="cpu").eval()
+        self.batch_size = batch_size
+
+    @torch.no_grad()
+    def features(self, videos: torch.Tensor) -> np.ndarray:
+        out = []
+        for start in range(0, videos.shape[0], self.batch_size):
+            chunk = videos[start : start + self.batch_size].float().permute(0, 2, 1, 3, 4) * 2 - 1
+            out.append(self.detector(chunk, rescale=False, resize=True, return_features=True).cpu().numpy())
+        return np.concatenate(out)
+
+    def __call__(self, real: torch.Tensor, fake: torch.Tensor) -> float:
+        if real.shape[0] < 2 or fake.shape[0] < 2:
+            raise GhvaeError("FVD needs at least 2 videos on each side (it fits a Gaussian to each set)")
+        return frechet_distance(*gaussian_stats(self.features(real)), *gaussian_stats(self.features(fake)))

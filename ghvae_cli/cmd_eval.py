@@ -1,0 +1,274 @@
+"""`ghvae eval plan` (visual-foresight planning trials) and `ghvae eval video` (prediction metrics)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from ghvae.errors import GhvaeError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("eval", help="evaluate a model: planning success in MuJoCo, or video metrics")
+    sub = p.add_subparsers(dest="eval_command", required=True, metavar="WHAT")
+
+    plan = sub.add_parser(
+        "plan",
+        help="visual-foresight planning trials on goal tasks (success rate ± s.e.)",
+        description="Plan towards the last frame of each goal episode with a checkpoint (random shooting as "
+        "in the paper's appendix B.2, or CEM), or with a reference: --model oracle (the simulator as the "
+        "model: the ceiling of planner and cost) or --model random (random actions: the floor).",
+    )
+    plan.add_argument("checkpoint", nargs="?", help="a checkpoint directory or a run directory (run.json)")
+    plan.add_argument("--model", choices=("oracle", "random"), help="a reference instead of a checkpoint")
+    plan.add_argument("--env", help="environment name (default: the tasks'; checked against them)")
+    plan.add_argument(
+        "--tasks", required=True, help="LeRobot dataset of goal episodes (ghvae collect --policy goal)"
+    )
+    plan.add_argument("--trials", type=int, help="number of trials (default: one per task)")
+    plan.add_argument("--planner", choices=("shooting", "cem"), help="planner (default shooting)")
+    plan.add_argument("--planner-config", type=Path, help="YAML/JSON mapping of planner fields (the plan's)")
+    plan.add_argument("--samples", type=int, help="action sequences per sampling round (default 140)")
+    plan.add_argument("--horizon", type=int, help="planning horizon T (default 10)")
+    plan.add_argument("--iterations", type=int, help="CEM rounds per re-plan (default 3)")
+    plan.add_argument("--elites", type=int, help="CEM elites (default 14)")
+    plan.add_argument("--max-steps", type=int, default=50, help="actions per trial (default 50)")
+    plan.add_argument("--tolerance", type=float, default=0.03, help="success radius in metres (default 0.03)")
+    plan.add_argument("--min-move", type=float, help="tasks: an object must have moved at least this far (m)")
+    plan.add_argument(
+        "--context", type=int, help="context frames of a checkpoint (default: training's, else 2)"
+    )
+    plan.add_argument(
+        "--resolution", type=int, help="references: planning resolution (default: the goal images')"
+    )
+    plan.add_argument(
+        "--action-stats",
+        help="references: a training dataset whose action mean/std to sample from (default: uniform in bounds)",
+    )
+    plan.add_argument(
+        "--goal",
+        choices=("stored", "render"),
+        default="stored",
+        help="goal image: the dataset's last frame (stored, decoded video) or that frame re-rendered from "
+        "its exact physics state, free of compression noise (render)",
+    )
+    plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--workers", type=int, help="parallel trial processes (default: one per core)")
+    plan.add_argument("--record", type=Path, help="write each trial as MP4 and MCAP into this directory")
+    plan.add_argument("--json", action="store_true", help="print the result as JSON")
+    plan.add_argument("--out", type=Path, help="write the result JSON here (atomically)")
+    plan.set_defaults(func=plan_command)
+
+    video = sub.add_parser(
+        "video",
+        help="PSNR/SSIM (LPIPS/FVD where weights are local) over held-out windows, best of N samples",
+    )
+    video.add_argument("checkpoint", help="a checkpoint directory or a run directory (run.json)")
+    video.add_argument(
+        "--dataset",
+        required=True,
+        help="LeRobot dataset (root or repo id), or 'synthetic[:key=value,...]' for the in-memory shapes",
+    )
+    video.add_argument(
+        "--samples", type=int, default=5, help="samples per window; the best counts (default 5)"
+    )
+    video.add_argument("--windows", type=int, default=64, help="held-out windows to score (default 64)")
+    video.add_argument("--horizon", type=int, default=10, help="predicted frames per window (default 10)")
+    video.add_argument("--context", type=int, help="context frames (default: training's, else 2)")
+    video.add_argument("--split", default="val", help="dataset split (default val)")
+    video.add_argument("--image-key", help="the dataset's camera key (default: its only/first image key)")
+    video.add_argument("--batch-size", type=int, default=8)
+    video.add_argument("--seed", type=int, default=0)
+    video.add_argument(
+        "--grid-dir", type=Path, help="where the PNG/GIF grids go (default: beside --out, else ./)"
+    )
+    video.add_argument("--json", action="store_true", help="print the result as JSON")
+    video.add_argument("--out", type=Path, help="write the result JSON here (atomically)")
+    video.set_defaults(func=video_command)
+
+
+# -- plan ---------------------------------------------------------------------------------------------
+def planner_config_from_args(args: argparse.Namespace) -> Any:
+    """The plan's planner mapping (--planner-config), then the command-line flags over it."""
+    from ghvae.planning.planners import PlannerConfig
+
+    fields: dict[str, Any] = {}
+    if args.planner_config is not None:
+        import yaml
+
+        try:
+            data = yaml.safe_load(Path(args.planner_config).read_text())
+        except (OSError, yaml.YAMLError) as error:
+            raise GhvaeError(f"--planner-config {args.planner_config}: cannot read it ({error})") from None
+        if not isinstance(data, dict):
+            raise GhvaeError(f"--planner-config {args.planner_config}: expected a mapping of planner fields")
+        fields.update(data.get("planner", data))
+    for flag, name in (("planner", "kind"), ("samples", "samples"), ("horizon", "horizon")):
+        if getattr(args, flag) is not None:
+            fields[name] = getattr(args, flag)
+    for name in ("iterations", "elites"):
+        if getattr(args, name) is not None:
+            fields[name] = getattr(args, name)
+    return PlannerConfig.from_dict(fields)
+
+
+def load_planning_tasks(source: str, min_move: float | None) -> list[Any]:
+    try:
+        from ghvae.data.tasks import load_tasks
+    except ModuleNotFoundError as error:
+        raise GhvaeError(
+            f"planning tasks need ghvae.data.tasks, which is not installed here ({error})"
+        ) from None
+    kwargs: dict[str, Any] = {}
+    if min_move is not None:
+        kwargs["min_distance"] = min_move
+    return list(load_tasks(source, **kwargs))
+
+
+def action_stats_of(source: str) -> dict[str, list[float]]:
+    from ghvae.data.windows import WindowDataset
+
+    return WindowDataset(
+        source, context=1, horizon=1, split="train", cache=False, progress=False
+    ).action_stats()
+
+
+def plan_command(args: argparse.Namespace) -> int:
+    import os
+
+    # Mesa's software rasteriser would start a thread per core for each 64x64 frame; one is faster here.
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    from ghvae.evaluation import PlanSpec, evaluate_planning, resolve_checkpoint
+
+    if (args.checkpoint is None) == (args.model is None):
+        raise GhvaeError("give either a checkpoint/run directory or --model oracle|random (exactly one)")
+    model = args.model if args.model is not None else str(resolve_checkpoint(args.checkpoint))
+    planner = planner_config_from_args(args)
+    tasks = load_planning_tasks(args.tasks, args.min_move)
+    if not tasks:
+        raise GhvaeError(f"{args.tasks} holds no goal task (no episode in which an object moved far enough)")
+    env = args.env or tasks[0].env
+    spec = PlanSpec(
+        model=model,
+        env=env,
+        planner=planner,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        tolerance=args.tolerance,
+        context=args.context,
+        resolution=args.resolution,
+        action_stats=action_stats_of(args.action_stats) if args.action_stats else None,
+        record_dir=str(args.record) if args.record else None,
+        goal=args.goal,
+    )
+    result = evaluate_planning(spec, tasks, trials=args.trials, workers=args.workers)
+    result["tasks"] = str(args.tasks)
+    if args.checkpoint is not None:
+        result["source"] = str(args.checkpoint)
+    _emit(result, args, _plan_summary)
+    return 0
+
+
+def _plan_summary(r: dict[str, Any]) -> str:
+    from ghvae.evaluation import model_label
+
+    env = "" if r["env_success_rate"] is None else f", env success {r['env_success_rate']:.0%}"
+    return (
+        f"{model_label(r['model'])} on {r['env']}: success {r['success_rate']:.1%} ± {r['stderr']:.1%} over "
+        f"{r['trials']} trials{env}; mean final distance {r['mean_final_distance'] * 100:.1f} cm "
+        f"(from {r['mean_initial_distance'] * 100:.1f} cm); {r['replan_seconds']:.2f} s per re-plan"
+    )
+
+
+# -- video --------------------------------------------------------------------------------------------
+def open_video_dataset(
+    spec: str, *, resolution: int, context: int, horizon: int, split: str, image_key: str | None
+) -> Any:
+    if spec == "synthetic" or spec.startswith("synthetic:"):
+        from ghvae.synthetic import SyntheticShapes
+
+        fields: dict[str, Any] = {}
+        for part in filter(None, spec.partition(":")[2].split(",")):
+            key, _, value = part.partition("=")
+            if not value:
+                raise GhvaeError(
+                    f"--dataset {spec}: expected key=value pairs after 'synthetic:', got {part!r}"
+                )
+            fields[key.strip()] = int(value)
+        fields.setdefault("episode_length", max(20, context + horizon))
+        try:
+            return SyntheticShapes(
+                resolution=resolution, context=context, horizon=horizon, split=split, **fields
+            )
+        except (TypeError, ValueError) as error:
+            raise GhvaeError(f"--dataset {spec}: {error}") from None
+    from ghvae.data.windows import WindowDataset
+
+    return WindowDataset(
+        spec, image_key=image_key, resolution=resolution, context=context, horizon=horizon, split=split
+    )
+
+
+def video_command(args: argparse.Namespace) -> int:
+    from ghvae.evaluation import checkpoint_context, evaluate_video, load_checkpoint
+
+    model, manifest, path = load_checkpoint(args.checkpoint)
+    context = checkpoint_context(manifest, args.context)
+    resolution = int(model.config.resolution)
+    dataset = open_video_dataset(
+        args.dataset,
+        resolution=resolution,
+        context=context,
+        horizon=args.horizon,
+        split=args.split,
+        image_key=args.image_key,
+    )
+    grid_dir = args.grid_dir or (args.out.parent if args.out else Path("."))
+    stem = f"video-{path.parent.name}-{path.name}" if path.name == "model" else f"video-{path.name}"
+    result = evaluate_video(
+        model,
+        dataset,
+        context=context,
+        samples=args.samples,
+        windows=args.windows,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        grid_path=Path(grid_dir) / f"{stem}.png",
+        gif_path=Path(grid_dir) / f"{stem}.gif",
+    )
+    result.update(
+        {"model": str(path), "dataset": args.dataset, "split": args.split, "source": args.checkpoint}
+    )
+    _emit(result, args, _video_summary)
+    return 0
+
+
+def _video_summary(r: dict[str, Any]) -> str:
+    lines = [
+        f"{r['windows']} windows, best of {r['samples']}: PSNR {r['psnr']:.2f} ± {r['psnr_stderr']:.2f} dB, "
+        f"SSIM {r['ssim']:.3f} ± {r['ssim_stderr']:.3f}"
+    ]
+    if r["lpips"] is not None:
+        lines.append(f"LPIPS {r['lpips']:.4f} ± {r['lpips_stderr']:.4f}")
+    if r["fvd"] is not None:
+        lines.append(f"FVD {r['fvd']:.1f}")
+    lines += r["messages"]
+    if "grid" in r:
+        lines.append(f"grid: {r['grid']}  gif: {r.get('gif')}")
+    return "\n".join(lines)
+
+
+def _emit(result: dict[str, Any], args: argparse.Namespace, summary: Any) -> None:
+    from ghvae.fileio import atomic_write_json
+
+    if args.out is not None:
+        atomic_write_json(args.out, result)
+    if args.json:
+        print(json.dumps(result, indent=2, sort_keys=True, default=float))
+    else:
+        print(summary(result))
+        if args.out is not None:
+            print(f"result: {args.out}", file=sys.stderr)

@@ -1,0 +1,171 @@
+"""Video metrics: PSNR/SSIM against their definitions, best-of-N, the optional metrics' availability
+messages, FVD's plumbing through a stand-in I3D, and `ghvae eval video` end to end on a tiny model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ghvae import metrics
+from ghvae.errors import GhvaeError
+
+
+def test_psnr_matches_its_definition_and_caps_identical_frames() -> None:
+    rng = np.random.default_rng(0)
+    truth = torch.from_numpy(rng.uniform(0.2, 0.8, (3, 16, 16)))
+    noisy = truth + 0.05 * torch.from_numpy(rng.standard_normal((3, 16, 16)))
+    mse = float(((noisy.clamp(0, 1) - truth) ** 2).mean())
+    assert metrics.psnr(noisy, truth) == pytest.approx(10 * np.log10(1 / mse), rel=1e-6)
+    assert metrics.psnr(truth, truth) == 100.0
+    assert metrics.psnr(truth + 0.2, truth) < metrics.psnr(noisy, truth)
+
+
+def test_ssim_is_one_for_identical_frames_and_falls_with_distortion() -> None:
+    rng = np.random.default_rng(1)
+    truth = torch.from_numpy(rng.uniform(0, 1, (3, 32, 32))).float()
+    slight = (truth + 0.05 * torch.randn(3, 32, 32, generator=torch.Generator().manual_seed(0))).clamp(0, 1)
+    assert metrics.ssim(truth, truth) == pytest.approx(1.0)
+    assert 0 < metrics.ssim(torch.full_like(truth, 0.5), truth) < metrics.ssim(slight, truth) < 1
+    assert metrics.ssim(truth[:, :5, :5], truth[:, :5, :5]) == pytest.approx(
+        1.0
+    )  # small frames: smaller window
+    with pytest.raises(GhvaeError, match=r"\[3, H, W\]"):
+        metrics.ssim(truth[0], truth[0])
+
+
+def test_best_of_samples_picks_the_sample_with_the_best_mean() -> None:
+    scores = np.array([[20.0, 22.0], [25.0, 18.0], [21.0, 24.0]])
+    assert metrics.best_of_samples(scores) == (22.5, pytest.approx([21.0, 24.0]))
+    assert metrics.best_of_samples(scores, higher_is_better=False)[0] == 21.0
+    truth = torch.rand(4, 3, 8, 8)
+    samples = torch.stack([truth, (truth + 0.3).clamp(0, 1)])
+    per_frame = metrics.frame_scores(samples, truth, "psnr")
+    assert per_frame.shape == (2, 4) and (per_frame[0] > per_frame[1]).all()
+    with pytest.raises(GhvaeError, match="do not line up"):
+        metrics.frame_scores(samples[:, :3], truth)
+
+
+def test_mean_and_stderr() -> None:
+    mean, se = metrics.mean_and_stderr([1.0, 2.0, 3.0, 4.0])
+    assert mean == 2.5 and se == pytest.approx(np.std([1, 2, 3, 4], ddof=1) / 2)
+    assert metrics.mean_and_stderr([5.0]) == (5.0, 0.0)
+
+
+def test_frechet_distance_of_gaussians() -> None:
+    assert metrics.frechet_distance(np.zeros(3), np.eye(3), np.zeros(3), np.eye(3)) == pytest.approx(
+        0, abs=1e-9
+    )
+    # 1-D: (mu1 - mu2)^2 + (s1 - s2)^2
+    d = metrics.frechet_distance(np.array([1.0]), np.array([[4.0]]), np.array([3.0]), np.array([[1.0]]))
+    assert d == pytest.approx(4.0 + 1.0)
+
+
+def test_lpips_and_fvd_say_clearly_why_they_are_skipped(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    monkeypatch.delenv(metrics.I3D_ENV, raising=False)
+    status = metrics.lpips_status()
+    assert not status.available and "LPIPS skipped" in status.message
+    assert ("lpips" in status.message and "install" in status.message) or str(tmp_path) in status.message
+    fvd = metrics.fvd_status()
+    assert not fvd.available and metrics.I3D_FILE in fvd.message and metrics.I3D_ENV in fvd.message
+    with pytest.raises(GhvaeError, match="FVD skipped"):
+        metrics.FVDMetric()
+
+
+class StandInI3D(torch.nn.Module):
+    """The reference I3D's call signature; features are per-clip channel means and temporal differences."""
+
+    def forward(
+        self, x: torch.Tensor, rescale: bool = False, resize: bool = False, return_features: bool = False
+    ):
+        assert (
+            x.dim() == 5 and x.shape[1] == 3 and x.min() >= -1 and x.max() <= 1
+        )  # [N, 3, T, H, W] in [-1, 1]
+        means = x.mean(dim=(3, 4))  # [N, 3, T]
+        return torch.cat([means.mean(2), (means[:, :, 1:] - means[:, :, :-1]).abs().mean(2)], 1)
+
+
+def test_fvd_runs_through_a_torchscript_detector_found_by_its_environment_variable(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    path = tmp_path / "i3d.pt"
+    torch.jit.script(StandInI3D()).save(str(path))
+    monkeypatch.setenv(metrics.I3D_ENV, str(path))
+    assert metrics.fvd_status().available
+    fvd = metrics.FVDMetric(batch_size=3)
+    g = torch.Generator().manual_seed(0)
+    real = torch.rand(12, 6, 3, 8, 8, generator=g)
+    same = metrics.FVDMetric.__call__(fvd, real, real)
+    shifted = fvd(real, (real * 0.5).clamp(0, 1))
+    assert same == pytest.approx(0.0, abs=1e-6) and shifted > 0.01
+    with pytest.raises(GhvaeError, match="at least 2 videos"):
+        fvd(real[:1], real[:1])
+
+
+# -- end to end on a tiny model ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 1-module tiny GHVAE checkpoint (untrained weights: these tests need the predict call, not skill)."""
+    from ghvae.build import build_model
+    from ghvae.checkpoint import save_checkpoint
+    from ghvae.config import load_model_config
+
+    torch.manual_seed(0)
+    model = build_model(load_model_config("tiny", num_modules=1))
+    model.actions.set_stats([0.0, 0.0, 0.0, 0.5], [0.5, 0.5, 0.5, 0.5])  # a {0, 1} gripper
+    path = tmp_path_factory.mktemp("tiny-video") / "model"
+    save_checkpoint(path, model, {"stage": 1, "context": 2})
+    return path
+
+
+def test_video_evaluation_scores_best_of_n_and_writes_grids(tiny_model_dir: Path, tmp_path: Path) -> None:
+    from ghvae.checkpoint import load_model
+    from ghvae.evaluation import evaluate_video
+    from ghvae.synthetic import SyntheticShapes
+
+    model, _ = load_model(tiny_model_dir)
+    data = SyntheticShapes(episodes=24, episode_length=10, resolution=32, context=2, horizon=4, split="val")
+    calls = []
+    predict = model.predict
+    model.predict = lambda *a, **k: calls.append(a[2]) or predict(*a, **k)
+    one = evaluate_video(model, data, context=2, samples=1, windows=6, seed=0, progress=False)
+    many = evaluate_video(
+        model, data, context=2, samples=4, windows=6, seed=0, progress=False,
+        grid_path=tmp_path / "g.png", gif_path=tmp_path / "g.gif",
+    )  # fmt: skip
+    assert set(calls) == {1, 4}
+    assert one["windows"] == many["windows"] == 6 and many["horizon"] == 4
+    assert 5 < one["psnr"] < 60 and 0 < one["ssim"] <= 1 and one["psnr_stderr"] > 0
+    assert len(many["psnr_per_step"]) == 4
+    # best of 4 is at least as good as a single sample, in expectation and here by a margin
+    assert many["psnr"] > one["psnr"] - 0.5 and many["ssim"] >= one["ssim"] - 0.01
+    assert (tmp_path / "g.png").stat().st_size > 0 and (tmp_path / "g.gif").stat().st_size > 0
+    assert many["lpips"] is None and any("LPIPS" in m for m in many["messages"])
+    again = evaluate_video(model, data, context=2, samples=4, windows=6, seed=0, progress=False)
+    assert again["psnr"] == many["psnr"] and again["ssim"] == many["ssim"]
+
+
+def test_eval_video_command_writes_the_result_json(tiny_model_dir: Path, tmp_path: Path, capsys) -> None:
+    from ghvae_cli.main import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"final_model": str(tiny_model_dir)}))
+    out = tmp_path / "eval" / "video.json"
+    code = main(
+        ["eval", "video", str(run), "--dataset", "synthetic:episodes=24,episode_length=10", "--horizon", "4",
+         "--samples", "2", "--windows", "4", "--json", "--out", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    printed = json.loads(capsys.readouterr().out)
+    stored = json.loads(out.read_text())
+    assert stored["psnr"] == printed["psnr"] and stored["windows"] == 4 and stored["samples"] == 2
+    assert Path(stored["grid"]).parent == out.parent and Path(stored["gif"]).is_file()
+    assert main(["eval", "video", str(tmp_path), "--dataset", "synthetic"]) == 2
+    assert "neither a checkpoint" in capsys.readouterr().err
