@@ -158,3 +158,17 @@ def test_paper_preset_is_about_600m_parameters_in_balanced_modules() -> None:
     counts = [sum(p.numel() for p in m.parameters()) for m in model.stack]
     assert 500e6 < sum(counts) < 700e6
     assert max(counts) / min(counts) < 1.5, counts
+
+
+def test_every_preset_builds_and_scores_a_window() -> None:
+    from ghvae.build import build_model
+    from ghvae.config import PRESETS
+
+    for name in PRESETS:
+        config = load_model_config(name)
+        if name == "paper":
+            continue  # 635 M parameters: profiled under FakeTensorMode in test_memory instead
+        model = build_model(config)
+        res = config.resolution
+        frames = torch.rand(1, 4, 3, res, res)
+        assert torch.isfinite(model.loss(frames, torch.zeros(1, 3, 4), context=2).loss), name
