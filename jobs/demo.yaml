@@ -30,7 +30,8 @@ evaluations:
     env: tabletop-push
     tasks: runs/data/tabletop-push-goals
     collect_tasks: {env: tabletop-push, episodes: 8, steps: 20, seed: 1000, policy: goal}
-    trials: 4
+    trials: 2
+    max_steps: 20        # the paper runs 50; on 2 CPU cores a re-plan (140 x 10 predictions) takes ~10 s
     references: [oracle, random]
 resources:
   backend: local

@@ -143,10 +143,14 @@ def expand(plan: Plan) -> list[Job]:
                 "tasks": evaluation.tasks,
                 "trials": evaluation.trials,
                 "planner": evaluation.planner,
+                "sequences": evaluation.sequences,
+                "max_steps": evaluation.max_steps,
                 "seed": evaluation.seed,
                 "action_stats": data.get("source"),
             }
-            job_deps = deps if model_name == "checkpoint" else ["prepare", *deps[1:]]  # action stats from the data
+            job_deps = (
+                deps if model_name == "checkpoint" else ["prepare", *deps[1:]]
+            )  # action stats from the data
             jobs.append(Job(f"eval-plan-{i}-{model_name}", "eval-plan", spec, deps=job_deps))
     keys: dict[str, str] = {}
     for job in jobs:  # dependencies always come first

@@ -117,6 +117,8 @@ class EvalSpec(Strict):
     tasks: str | None = None  # plan: LeRobot dataset of goal episodes
     collect_tasks: CollectSpec | None = None  # plan: collect the goal episodes first if missing
     trials: int = Field(10, ge=1)
+    sequences: int = Field(140, ge=1)  # plan: action sequences sampled per re-plan (the paper's 140)
+    max_steps: int = Field(50, ge=1)  # plan: actions per trial (the paper's 50)
     planner: Literal["shooting", "cem"] = "shooting"
     references: list[Literal["oracle", "random"]] = Field(default_factory=list)
     seed: int = 0

@@ -88,7 +88,9 @@ def final_weights(runs: Path, run_id: str) -> dict[str, torch.Tensor]:
 def local_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     tmp = tmp_path_factory.mktemp("local")
     runs = tmp / "runs"
-    run_id = ghvae("submit", str(write_plan(tmp, "tiny", report=True)), "--runs-dir", str(runs)).stdout.split()[0]
+    run_id = ghvae(
+        "submit", str(write_plan(tmp, "tiny", report=True)), "--runs-dir", str(runs)
+    ).stdout.split()[0]
     return runs, run_id
 
 
@@ -358,3 +360,15 @@ def test_a_sweep_expands_into_one_run_per_member() -> None:
     plans = [expand(validate_plan_mapping(data, "sweep")) for _, data in members]
     # K = 1 and K = 2 with the same prior share their first stage.
     assert plans[0][1].key == plans[2][1].key and plans[0][1].key != plans[1][1].key
+
+
+@pytest.mark.parametrize("plan", sorted((REPO / "jobs").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
+    from orchestrator.jobs import expand
+
+    _, members = load_plan(plan)
+    for _, member in members:
+        jobs = expand(member)
+        assert [j.id for j in jobs if j.kind == "train"] == [
+            f"train-{k}" for k in range(1, member.model.modules + 1)
+        ]
