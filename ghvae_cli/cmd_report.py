@@ -123,7 +123,7 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
                 _num(result.get("seconds"), 0),
             ]
         )
-        grid = Path(videos[job["id"]][0]["work_dir"]) / "predictions.png" if job["id"] in videos else None
+        grid = Path(video["grid"]) if video.get("grid") else None
         if grid is not None and grid.is_file():
             pictures += [f"**{job['id']}**", "", f"![{job['id']} predictions]({_link(grid, run_dir)})", ""]
     lines += _table(
