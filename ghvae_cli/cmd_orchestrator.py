@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -135,15 +134,10 @@ def schedule_command(args: argparse.Namespace) -> int:
 
 
 def run_job_command(args: argparse.Namespace) -> int:
+    from ghvae_cli.cmd_train import leave_rank
     from orchestrator.worker import main
 
-    code = main(args.job)
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        # gloo ranks can abort at interpreter exit after a clean shutdown (method.md): leave at once.
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    return code
+    return leave_rank(main(args.job))
 
 
 def _duration(job: dict) -> float | None:

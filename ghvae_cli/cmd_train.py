@@ -31,9 +31,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def train_stage_command(args: argparse.Namespace) -> int:
     from ghvae.train import main_stage_process
 
-    code = main_stage_process(args.config)
+    return leave_rank(main_stage_process(args.config))
+
+
+def leave_rank(code: int) -> int:
+    """Under torchrun, exit at once: gloo ranks can abort at interpreter exit after a clean shutdown (method.md)."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        # gloo ranks can abort at interpreter exit after a clean shutdown (method.md): leave at once.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
