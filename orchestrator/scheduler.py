@@ -301,7 +301,7 @@ class Scheduler:
                 last_metrics={k: v for k, v in flat.items() if isinstance(v, int | float)} or None,
             )
             self.say(f"[{run_id}] {job['id']}: {'reused' if reused else 'done'}")
-        elif code == EXIT_CANCELLED:
+        elif code == EXIT_CANCELLED or self.store.run(run_id)["state"] == "cancelling":
             fields["state"] = "cancelled"
             self.say(f"[{run_id}] {job['id']}: cancelled at a checkpoint")
         elif code == EXIT_INVALID_INPUT:
