@@ -104,6 +104,28 @@ class StageConfig:
 
 
 # -- the model of a stage ---------------------------------------------------------------------------
+def build_stage_model(
+    model_config: ModelConfig, mode: str, cached_levels: int = 0
+) -> tuple[nn.Module, list[nn.Parameter], list[str]]:
+    """The model as a stage holds it (frozen modules, dropped parts), before any weights are loaded.
+
+    Returns (model, trainable params, the checkpoint parts the stage trains). The memory profiler builds
+    its stages with this too, so what it measures is what training holds.
+    """
+    model = build_model(model_config)
+    if mode == "greedy":
+        if not isinstance(model, GHVAE):
+            raise GhvaeError("greedy stages need a GHVAE model; train the SVG' baseline with mode: e2e")
+        params = model.set_greedy_stage(model.num_modules)
+        trained = [f"module_{model.num_modules}"]
+    else:
+        params = model.set_end_to_end()
+        trained = [name for name in model_parts(model) if name != "actions"]
+    if hasattr(model, "drop_unused"):
+        model.drop_unused(cached_levels)
+    return model, params, trained
+
+
 def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Parameter], list[str], list[str]]:
     """Build the stage's model, freeze what the mode freezes, load `init`.
 
@@ -111,24 +133,15 @@ def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Paramet
     init — and the names of the tensors read from init).
     """
     model_config = ModelConfig.from_dict(config.model)
+    top = model_config.num_modules if model_config.kind == "ghvae" else 1
+    if config.mode == "greedy" and top > 1 and config.init is None:
+        raise GhvaeError(f"greedy stage {top} needs `init`: the checkpoint of stage {top - 1}")
+    if config.mode == "e2e" and config.feature_cache:
+        raise GhvaeError("an end-to-end stage trains every encoder, so it cannot read a feature cache")
     torch.manual_seed(config.seed)
-    model = build_model(model_config)
-    top = model.num_modules
-    cached = top - 1 if config.feature_cache else 0
-    if config.mode == "greedy":
-        if not isinstance(model, GHVAE):
-            raise GhvaeError("greedy stages need a GHVAE model; train the SVG' baseline with mode: e2e")
-        params = model.set_greedy_stage(top)
-        trained = [f"module_{top}"]
-        if top > 1 and config.init is None:
-            raise GhvaeError(f"greedy stage {top} needs `init`: the checkpoint of stage {top - 1}")
-    else:
-        if config.feature_cache:
-            raise GhvaeError("an end-to-end stage trains every encoder, so it cannot read a feature cache")
-        params = model.set_end_to_end()
-        trained = [name for name in model_parts(model) if name != "actions"]
-    if hasattr(model, "drop_unused"):
-        model.drop_unused(cached)
+    model, params, trained = build_stage_model(
+        model_config, config.mode, top - 1 if config.feature_cache else 0
+    )
     loaded: list[str] = []
     if config.init is not None:
         init_manifest = read_manifest(Path(config.init))

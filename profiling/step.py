@@ -26,12 +26,11 @@ from typing import Any
 import torch
 from torch._subclasses.fake_tensor import FakeTensor, FakeTensorMode
 
-from ghvae.build import build_model
 from ghvae.config import ModelConfig
 from ghvae.distributed import World
 from ghvae.errors import GhvaeError
 from ghvae.model import GHVAE, StepOptions
-from ghvae.train import stage_step
+from ghvae.train import build_stage_model, stage_step
 from profiling.tracker import (
     CATEGORIES,
     GRADIENTS,
@@ -156,17 +155,8 @@ def build_stage(
     config: ModelConfig, variant: Variant
 ) -> tuple[torch.nn.Module, list[torch.nn.Parameter], int]:
     """The stage's model as training holds it (see the module docstring); returns (model, params, cached)."""
-    model = build_model(config)
-    top = config.num_modules
-    cached = top - 1 if variant.cache else 0
-    if variant.mode == "greedy":
-        if not isinstance(model, GHVAE):
-            raise GhvaeError("greedy variants need a GHVAE model")
-        params = model.set_greedy_stage(top)
-    else:
-        params = model.set_end_to_end()
-    if hasattr(model, "drop_unused"):
-        model.drop_unused(cached)
+    cached = config.num_modules - 1 if variant.cache else 0
+    model, params, _ = build_stage_model(config, variant.mode, cached)
     if variant.options.frozen_dtype is not None and isinstance(model, GHVAE):
         model.cast_frozen(variant.options.frozen_dtype)
     return model, params, cached
