@@ -36,7 +36,7 @@ from ghvae.distributed import (
     shutdown,
 )
 from ghvae.errors import GhvaeError, NonFiniteLossError
-from ghvae.fileio import atomic_write_json
+from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import peak_memory
 from ghvae.model import GHVAE, StepOptions
 from ghvae.progress import StepProgress
@@ -430,8 +430,6 @@ def _truncate_metrics(path: Path, step: int) -> None:
     """On resume, drop records past the checkpoint so the log reads as one uninterrupted run."""
     if not path.is_file():
         return
-    from ghvae.fileio import atomic_write_text
-
     kept = [
         line for line in path.read_text().splitlines() if line and json.loads(line).get("step", 0) <= step
     ]

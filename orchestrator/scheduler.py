@@ -167,6 +167,7 @@ class Scheduler:
         self.max_parallel = max_parallel
         self.running: dict[tuple[str, str], Running] = {}
         self.quiet = quiet
+        self._plans: dict[str, Plan] = {}  # validated once per run, not at every launch
         self._last_report = 0.0
 
     def say(self, message: str) -> None:
@@ -258,7 +259,9 @@ class Scheduler:
             if job["kind"].startswith("eval") or job["kind"] == "report"
             else job_argv(job["kind"], job_file, job["processes"])
         )
-        plan = run_plan(self.store, run_id)
+        if run_id not in self._plans:
+            self._plans[run_id] = run_plan(self.store, run_id)
+        plan = self._plans[run_id]
         cpus = plan.resources.cpus_per_job * job["processes"]
         gpus = plan.resources.gpus_per_stage if job["kind"] in ("train", "finetune") else 0
         handle = self.backend.launch(argv, work / "log.txt", cpus, gpus)
