@@ -120,7 +120,12 @@ def load_model_config(
             data["modules"] = modules
         else:
             data[key] = value
-    if num_modules is not None:
+    if num_modules is not None and data.get("kind", "ghvae") == "svg":
+        if num_modules != 1:
+            raise GhvaeError(
+                f"preset {preset!r} is the one-level SVG' baseline; set modules: 1, not {num_modules}"
+            )
+    elif num_modules is not None:
         if num_modules < 1:
             raise GhvaeError(f"K must be >= 1, got {num_modules}")
         if num_modules > len(data["modules"]):

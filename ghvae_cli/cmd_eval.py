@@ -33,11 +33,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     plan.add_argument("--planner-config", type=Path, help="YAML/JSON mapping of planner fields (the plan's)")
     plan.add_argument("--samples", type=int, help="action sequences per sampling round (default 140)")
     plan.add_argument("--horizon", type=int, help="planning horizon T (default 10)")
+    plan.add_argument(
+        "--hold",
+        action="store_true",
+        help="one sequence per round holds still (zero actions), so the planner can stay once nothing "
+        "sampled is predicted to do better (not in the paper)",
+    )
     plan.add_argument("--iterations", type=int, help="CEM rounds per re-plan (default 3)")
     plan.add_argument("--elites", type=int, help="CEM elites (default 14)")
     plan.add_argument("--max-steps", type=int, default=50, help="actions per trial (default 50)")
     plan.add_argument("--tolerance", type=float, default=0.03, help="success radius in metres (default 0.03)")
-    plan.add_argument("--min-move", type=float, help="tasks: an object must have moved at least this far (m)")
+    plan.add_argument(
+        "--min-move", type=float, help="tasks: an object must have moved at least this far (m; default 0.04)"
+    )
     plan.add_argument(
         "--context", type=int, help="context frames of a checkpoint (default: training's, else 2)"
     )
@@ -112,6 +120,8 @@ def planner_config_from_args(args: argparse.Namespace) -> Any:
     for name in ("iterations", "elites"):
         if getattr(args, name) is not None:
             fields[name] = getattr(args, name)
+    if args.hold:
+        fields["hold"] = True
     return PlannerConfig.from_dict(fields)
 
 

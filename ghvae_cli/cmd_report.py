@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ghvae.errors import GhvaeError
 from ghvae.fileio import atomic_write_text
 
 
@@ -48,15 +49,42 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def memory_section(run_dir: Path, out_dir: Path) -> list[str]:
-    """The profiler's estimate for this run's stages beside what they measured, and the curve per K."""
+    """The profiler's estimate for this run's stages beside what they measured, then the paper's table
+    (end-to-end vs greedy, K = 1..K) for the run's model and batch, as text and as a plot."""
+    from dataclasses import replace
+
+    from profiling.report import build_rows, format_table, plot_rows
     from profiling.sources import estimate_stage, find_stages, format_stages
+    from profiling.step import PAPER_CONDITIONS
 
     try:
         records = find_stages(run_dir)
-    except Exception as error:  # a run without finished stages has no memory section
+    except GhvaeError as error:  # a run without finished stages has no memory section
         return [f"(no memory report: {error})"]
     estimates = [estimate_stage(r) for r in records]
-    return ["```", format_stages(records, estimates).rstrip(), "```"]
+    lines = ["```", format_stages(records, estimates).rstrip(), "```", ""]
+    largest = max(records, key=lambda r: (r.config.num_modules, r.mode == "greedy"))  # the stages' batch
+    if largest.config.kind != "ghvae":
+        return lines
+    conditions = replace(
+        PAPER_CONDITIONS,
+        batch_size=largest.batch_size or PAPER_CONDITIONS.batch_size,
+        context=largest.context or PAPER_CONDITIONS.context,
+        horizon=largest.horizon or PAPER_CONDITIONS.horizon,
+    )
+    configs = {k: largest.config.truncated(k) for k in range(1, largest.config.num_modules + 1)}
+    rows = build_rows(configs, ["e2e", "greedy"], conditions)
+    plot = out_dir / "memory.png"
+    plot_rows(rows, plot, title=f"training memory of this run's model, batch {conditions.batch_size}")
+    return lines + [
+        "End-to-end against greedy training of the same model at each K (estimated, `ghvae memory`):",
+        "",
+        "```",
+        format_table(rows, conditions).rstrip(),
+        "```",
+        "",
+        f"![memory per K]({_link(plot, run_dir)})",
+    ]
 
 
 def build_report(run_id: str, runs_dir: Path) -> Path:
@@ -65,8 +93,6 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
     store = Store(runs_dir)
     run = store.run(run_id)
     if run is None:
-        from ghvae.errors import GhvaeError
-
         raise GhvaeError(f"no run {run_id!r} in {runs_dir}; `ghvae status` lists the runs")
     run_dir = runs_dir / run_id
     jobs = [j for j in store.jobs(run_id) if j["kind"] != "report"]

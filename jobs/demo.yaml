@@ -29,7 +29,7 @@ evaluations:
   - kind: plan
     env: tabletop-push
     tasks: runs/data/tabletop-push-goals
-    collect_tasks: {env: tabletop-push, episodes: 8, steps: 20, seed: 1000, policy: goal}
+    collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
     trials: 2
     max_steps: 20        # the paper runs 50; on 2 CPU cores a re-plan (140 x 10 predictions) takes ~10 s
     references: [oracle, random]

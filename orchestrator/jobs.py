@@ -2,7 +2,8 @@
 
 (collect) -> prepare data (decode frames) -> train module 1 -> cache features of encoder 1 -> train
 module 2 -> cache features of encoders 1..2 -> ... -> train module K -> (end-to-end fine-tune) ->
-(evaluations). Each job is one process. A job's key hashes its spec and its dependencies' keys, so two
+(evaluations). With `stages.mode: end-to-end` the greedy chain is one job, `train-e2e`, training all K
+modules from scratch. Each job is one process. A job's key hashes its spec and its dependencies' keys, so two
 runs that share a prefix of stages share those jobs' work (and their output directories).
 """
 
@@ -66,38 +67,54 @@ def expand(plan: Plan) -> list[Job]:
     jobs.append(Job("prepare", "prepare", {"data": data}, deps=start))
     previous: str | None = None
     processes = plan.resources.processes_per_stage
-    for k in range(1, plan.model.modules + 1):
-        stage = plan.stages.for_module(k)
-        cache = None
-        if k > 1 and plan.stages.feature_cache:
-            cache = f"cache-{k - 1}"
-            jobs.append(
-                Job(
-                    cache,
-                    "cache",
-                    {
-                        "checkpoint": {"$output": previous, "path": "model"},
-                        "levels": k - 1,
-                        "data": data,
-                        "dtype": plan.stages.cache_dtype,
-                    },
-                    deps=[previous],
-                    module=k - 1,
-                )
-            )
+    if plan.stages.mode == "end-to-end":
         spec = {
-            "mode": "greedy",
-            "model": model.truncated(k).to_dict(),
+            "mode": "e2e",
+            "model": model.to_dict(),
             "data": data,
-            "init": {"$output": previous, "path": "model"} if previous else None,
-            "feature_cache": {"$output": cache, "path": "features"} if cache else None,
+            "init": None,
+            "feature_cache": None,
             "seed": plan.seed,
             "device": plan.resources.device,
-            **stage.model_dump(),
+            **plan.stages.for_module(plan.model.modules).model_dump(),
         }
-        deps = ["prepare"] + ([previous] if previous else []) + ([cache] if cache else [])
-        jobs.append(Job(f"train-{k}", "train", spec, deps=deps, module=k, processes=processes))
-        previous = f"train-{k}"
+        jobs.append(
+            Job("train-e2e", "train", spec, deps=["prepare"], module=plan.model.modules, processes=processes)
+        )
+        previous = "train-e2e"
+    else:
+        for k in range(1, plan.model.modules + 1):
+            stage = plan.stages.for_module(k)
+            cache = None
+            if k > 1 and plan.stages.feature_cache:
+                cache = f"cache-{k - 1}"
+                jobs.append(
+                    Job(
+                        cache,
+                        "cache",
+                        {
+                            "checkpoint": {"$output": previous, "path": "model"},
+                            "levels": k - 1,
+                            "data": data,
+                            "dtype": plan.stages.cache_dtype,
+                        },
+                        deps=[previous],
+                        module=k - 1,
+                    )
+                )
+            spec = {
+                "mode": "greedy",
+                "model": model.truncated(k).to_dict(),
+                "data": data,
+                "init": {"$output": previous, "path": "model"} if previous else None,
+                "feature_cache": {"$output": cache, "path": "features"} if cache else None,
+                "seed": plan.seed,
+                "device": plan.resources.device,
+                **stage.model_dump(),
+            }
+            deps = ["prepare"] + ([previous] if previous else []) + ([cache] if cache else [])
+            jobs.append(Job(f"train-{k}", "train", spec, deps=deps, module=k, processes=processes))
+            previous = f"train-{k}"
     final = previous
     if plan.finetune is not None:
         spec = {
@@ -147,6 +164,7 @@ def expand(plan: Plan) -> list[Job]:
                 "max_steps": evaluation.max_steps,
                 "seed": evaluation.seed,
                 "action_stats": data.get("source"),
+                **({"hold": True} if evaluation.hold else {}),  # absent when off: older runs' keys hold
             }
             job_deps = (
                 deps if model_name == "checkpoint" else ["prepare", *deps[1:]]

@@ -94,6 +94,9 @@ class StageSpec(Strict):
 
 
 class StagesSpec(StageSpec):
+    # greedy: one stage per module (module k trained with 1..k-1 frozen); end-to-end: one stage training
+    # all K modules from scratch (the paper's Ablation 2 baseline, and the only way to train SVG')
+    mode: Literal["greedy", "end-to-end"] = "greedy"
     per_module: dict[int, dict[str, Any]] = Field(default_factory=dict)  # module k -> StageSpec fields
     feature_cache: bool = True
     cache_dtype: Literal["float16", "bfloat16", "float32"] = "float16"
@@ -120,6 +123,7 @@ class EvalSpec(Strict):
     sequences: int = Field(140, ge=1)  # plan: action sequences sampled per re-plan (the paper's 140)
     max_steps: int = Field(50, ge=1)  # plan: actions per trial (the paper's 50)
     planner: Literal["shooting", "cem"] = "shooting"
+    hold: bool = False  # plan: one sampled sequence holds still (`ghvae eval plan --hold`; not the paper's)
     references: list[Literal["oracle", "random"]] = Field(default_factory=list)
     seed: int = 0
 
@@ -207,9 +211,14 @@ def validate_plan_mapping(data: Any, source: str) -> Plan:
     except ValidationError as error:
         raise PlanError(_format_errors(source, error)) from None
     try:
-        model_config(plan)
+        config = model_config(plan)
     except GhvaeError as error:
         raise PlanError(f"{source}: model: {error}") from None
+    if config.kind == "svg" and plan.stages.mode == "greedy":
+        raise PlanError(
+            f"{source}: stages.mode: the SVG' baseline ({plan.model.preset}) has no modules to train greedily; "
+            "set stages.mode: end-to-end"
+        )
     return plan
 
 

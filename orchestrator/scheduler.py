@@ -402,6 +402,8 @@ def command_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
     ]
     if spec["model"] in ("oracle", "random") and spec.get("action_stats"):
         argv += ["--action-stats", spec["action_stats"]]  # the training data's action distribution
+    if spec.get("hold"):
+        argv.append("--hold")
     return argv
 
 

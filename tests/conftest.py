@@ -11,7 +11,14 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(min(2, os.cpu_count() or 1))
 
-SYNTHETIC = {"kind": "synthetic", "episodes": 24, "episode_length": 10, "resolution": 32, "context": 2, "horizon": 4}
+SYNTHETIC = {
+    "kind": "synthetic",
+    "episodes": 24,
+    "episode_length": 10,
+    "resolution": 32,
+    "context": 2,
+    "horizon": 4,
+}
 
 
 @pytest.fixture

@@ -152,11 +152,13 @@ def test_goal_episodes_are_planning_tasks(tmp_path: Path) -> None:
     report = collect_dataset(
         "tabletop-push", root, episodes=3, steps=20, seed=0, policy="goal", progress=False
     )
-    assert report.moved_share > 0.5 and read_meta(root)["moved_share"] == pytest.approx(report.moved_share)
+    assert report.moved_share == 1.0 and read_meta(root)["moved_share"] == pytest.approx(report.moved_share)
     tasks = load_tasks(root)
-    assert len(tasks) == round(report.moved_share * 3)
+    assert len(tasks) == 3
     layout = open_layout(root)
-    cols = read_columns(layout, ["observation.object_poses", "observation.render_digest"])
+    cols = read_columns(
+        layout, ["observation.object_poses", "observation.render_digest", "observation.state"]
+    )
     names = read_meta(root)["object_names"]
     for task in tasks:
         assert task.start_state.dtype == np.float64 and task.goal_image.dtype == np.uint8
@@ -167,6 +169,15 @@ def test_goal_episodes_are_planning_tasks(tmp_path: Path) -> None:
         for name, pos in task.goal_positions.items():
             np.testing.assert_allclose(pos, last[names.index(name), :3])
             assert np.linalg.norm(pos - task.start_positions[name]) > 0.01
+        # The recorded push starts in contact range: fingertips at table height, just behind the object
+        # on its far side from the camera (front camera at -y), and ends with the object 4+ cm along.
+        pushed = max(
+            task.moved_objects, key=lambda n: np.linalg.norm(task.goal_positions[n] - task.start_positions[n])
+        )
+        start, push = task.start_positions[pushed], task.goal_positions[pushed] - task.start_positions[pushed]
+        hand = cols["observation.state"][info.start][:3]
+        assert hand[2] < 0.04 and np.linalg.norm(hand[:2] - start[:2]) < 0.09
+        assert np.linalg.norm(push[:2]) >= 0.04 and push[1] / np.linalg.norm(push[:2]) < -0.3
         with make_env(task.env, **task.env_kwargs) as env:
             env.set_physics_state(task.start_state)
             assert frame_digest(env.render_frame()) == cols["observation.render_digest"][info.start]

@@ -13,7 +13,9 @@ from ghvae.model import GHVAE, StepOptions
 from ghvae.svg import SVGPrime
 
 
-def make_batch(batch: int = 2, length: int = 6, res: int = 32, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def make_batch(
+    batch: int = 2, length: int = 6, res: int = 32, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     return torch.rand(batch, length, 3, res, res, generator=g), torch.randn(batch, length - 1, 4, generator=g)
 
@@ -40,8 +42,13 @@ def test_greedy_stage_gradients_reach_every_subnetwork_of_the_top_module_only() 
         assert all(p.grad is None for p in model.stack[j].parameters())
         assert not model.stack[j].training
     top = model.stack[2]
-    for name, net in [("encoder", top.encoder), ("decoder", top.decoder), ("prior", top.latent.prior_cell),
-                      ("posterior", top.latent.posterior), ("project", top.latent.project)]:
+    for name, net in [
+        ("encoder", top.encoder),
+        ("decoder", top.decoder),
+        ("prior", top.latent.prior_cell),
+        ("posterior", top.latent.posterior),
+        ("project", top.latent.project),
+    ]:
         total = sum(p.grad.abs().sum().item() for p in net.parameters())
         assert total > 0, f"{name} of module 3 got no gradient"
 
@@ -91,7 +98,9 @@ def test_memory_options_do_not_change_the_loss() -> None:
     torch.manual_seed(1)
     plain = model.loss(frames, actions, 2).loss
     torch.manual_seed(1)
-    checkpointed = model.loss(frames, actions, 2, options=StepOptions(checkpoint_frozen_decoders=True, checkpoint_trainable=True)).loss
+    checkpointed = model.loss(
+        frames, actions, 2, options=StepOptions(checkpoint_frozen_decoders=True, checkpoint_trainable=True)
+    ).loss
     torch.testing.assert_close(plain, checkpointed)
     checkpointed.backward()
     assert model.stack[1].encoder.net[0].weight.grad.abs().sum() > 0
@@ -111,11 +120,15 @@ def test_uniform_prior_and_action_free_models() -> None:
 def test_predict_shapes_range_diversity_and_seed() -> None:
     model = tiny(2).eval()
     frames, actions = make_batch(batch=3)
-    out = model.predict(frames[:, :2], actions[:, 1:], num_samples=4, generator=torch.Generator().manual_seed(5))
+    out = model.predict(
+        frames[:, :2], actions[:, 1:], num_samples=4, generator=torch.Generator().manual_seed(5)
+    )
     assert out.shape == (3, 4, 4, 3, 32, 32)
     assert out.min() >= 0 and out.max() <= 1
     assert (out[:, 0] - out[:, 1]).abs().max() > 1e-4, "samples should differ"
-    again = model.predict(frames[:, :2], actions[:, 1:], num_samples=4, generator=torch.Generator().manual_seed(5))
+    again = model.predict(
+        frames[:, :2], actions[:, 1:], num_samples=4, generator=torch.Generator().manual_seed(5)
+    )
     torch.testing.assert_close(out, again, rtol=0, atol=0)
 
 
@@ -128,14 +141,18 @@ def test_predict_rejects_actions_of_the_wrong_width() -> None:
 
 def test_svg_baseline_trains_and_predicts_through_the_same_interface() -> None:
     config = dataclasses.replace(
-        load_model_config("tiny", num_modules=1), kind="svg", svg={"downsamples": 2, "base_channels": 8, "lstm_channels": 16}
+        load_model_config("tiny", num_modules=1),
+        kind="svg",
+        svg={"downsamples": 2, "base_channels": 8, "lstm_channels": 16},
     )
     model = SVGPrime(config)
     frames, actions = make_batch()
     out = model.loss(frames, actions, 2)
     out.loss.backward()
     assert all(p.grad is not None for p in model.encoder.parameters())
-    pred = model.predict(frames[:, :2], actions[:, 1:], num_samples=2, generator=torch.Generator().manual_seed(0))
+    pred = model.predict(
+        frames[:, :2], actions[:, 1:], num_samples=2, generator=torch.Generator().manual_seed(0)
+    )
     assert pred.shape == (2, 2, 4, 3, 32, 32)
 
 

@@ -313,6 +313,18 @@ def test_the_ray_backend_runs_the_same_plan_with_the_same_result(local_run, tmp_
         subprocess.run([str(ray_bin), "stop", "--force"], capture_output=True, env=env, timeout=120)
 
 
+def test_end_to_end_mode_trains_every_module_from_scratch_in_one_job(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(tmp_path, "e2e", stages__mode="end-to-end", stages__steps=6)
+    run_id = ghvae("submit", str(plan), "--runs-dir", str(runs)).stdout.split()[0]
+    jobs = jobs_of(runs, run_id)
+    assert list(jobs) == ["prepare", "train-e2e"] and jobs["train-e2e"]["state"] == "done"
+    result = json.loads((Path(jobs["train-e2e"]["work_dir"]) / "result.json").read_text())
+    assert result["mode"] == "e2e" and result["encoders_loaded"] == [] and result["steps"] == 6
+    weights = final_weights(runs, run_id)  # module 2 exists and was trained with module 1, from scratch
+    assert weights and all(torch.isfinite(w).all() for w in weights.values())
+
+
 BAD_PLANS = [
     ({"stages__lr": "fast"}, "stages.lr"),
     ({"stages__stepz": 3}, "stages.stepz: unknown key"),
@@ -323,6 +335,8 @@ BAD_PLANS = [
     ({"model__preset": "huge"}, "unknown preset"),
     ({"evaluations": [{"kind": "plan"}]}, "evaluations.0: a plan evaluation needs env and tasks"),
     ({"sweep": {"grid": {"model.modules": [1, 7]}}}, "sweep member {'model.modules': 7}"),
+    ({"model__preset": "svg-demo", "model__modules": 1}, "set stages.mode: end-to-end"),
+    ({"model__preset": "svg-demo", "stages__mode": "end-to-end"}, "set modules: 1"),
 ]
 
 
@@ -369,6 +383,21 @@ def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
     _, members = load_plan(plan)
     for _, member in members:
         jobs = expand(member)
-        assert [j.id for j in jobs if j.kind == "train"] == [
-            f"train-{k}" for k in range(1, member.model.modules + 1)
-        ]
+        greedy = [f"train-{k}" for k in range(1, member.model.modules + 1)]
+        expected = greedy if member.stages.mode == "greedy" else ["train-e2e"]
+        assert [j.id for j in jobs if j.kind == "train"] == expected
+
+
+def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp_path: Path) -> None:
+    from orchestrator.jobs import expand
+    from orchestrator.scheduler import command_argv
+
+    evaluation = {"kind": "plan", "env": "tabletop-push", "tasks": "t", "references": ["oracle"]}
+    keys, argvs = {}, {}
+    for hold in (False, True):
+        _, [(_, plan)] = load_plan(
+            write_plan(tmp_path, f"hold{hold}", evaluations=[{**evaluation, "hold": hold}])
+        )
+        job = next(j for j in expand(plan) if j.id == "eval-plan-1-oracle")
+        keys[hold], argvs[hold] = job.key, command_argv("eval-plan", job.spec, tmp_path)
+    assert "--hold" in argvs[True] and "--hold" not in argvs[False] and keys[True] != keys[False]

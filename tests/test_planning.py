@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from ghvae.data.tasks import load_tasks
 from ghvae.errors import GhvaeError
 from ghvae.evaluation import (
     PlanSpec,
@@ -35,7 +36,7 @@ from ghvae.planning.models import (
     SimulatorOracle,
     image_to_tensor,
 )
-from ghvae.planning.planners import CEM, PlannerConfig, RandomShooting, l1_cost
+from ghvae.planning.planners import CEM, PlannerConfig, RandomShooting, l1_cost, make_planner
 from ghvae.planning.trial import run_trial
 
 BOUNDS = (np.full(4, -1.0), np.full(4, 1.0))
@@ -156,6 +157,22 @@ def test_random_shooting_executes_the_argmin_prefix_over_sequences_and_lengths()
     np.testing.assert_array_equal(plan.actions, calls[0][b, : t + 1])
     assert plan.cost == pytest.approx(costs.min())
     assert 0.5 + 0.05 * plan.actions[:, 0].sum() == pytest.approx(0.62, abs=0.01)
+
+
+@pytest.mark.parametrize("kind", ["shooting", "cem"])
+def test_with_hold_the_planner_stays_put_once_nothing_sampled_does_better(kind: str) -> None:
+    goal = torch.full((3, 4, 4), 0.5)  # the present frame (brightness 0.5) already is the goal
+    dist = distribution_from_stats([0.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.5, 1.0], *BOUNDS)
+    plans = {
+        hold: make_planner(PlannerConfig(kind=kind, samples=20, hold=hold), dist).plan(
+            brightness_rollout, goal, np.random.default_rng(0)
+        )
+        for hold in (False, True)
+    }
+    assert np.abs(plans[False].actions[:, 0]).sum() > 0  # without it, some move is always made
+    assert plans[True].cost == 0.0 and plans[True].best_index == 19
+    np.testing.assert_array_equal(plans[True].actions[:, :3], 0.0)
+    assert set(np.unique(plans[True].actions[:, 3])) <= {-1.0, 1.0}
 
 
 def test_cem_refines_beyond_one_round_of_shooting_and_uses_one_call_per_round() -> None:
@@ -364,55 +381,19 @@ def test_tiny_checkpoint_plans_in_one_predict_call_per_replan_and_repeats_under_
 
 
 # -- the real simulator ---------------------------------------------------------------------------
-def tabletop_tasks(count: int, resolution: int = 32) -> list[SimpleNamespace]:
-    """Goal episodes made here with the real tabletop env, easy for a greedy planner: the hand starts low
-    behind the one object and the goal frame is the end of a ~6 cm push toward the camera (no occlusion,
-    every step of the push lowers the image cost). The shipped goal tasks are harder (see the README)."""
-    from ghvae.envs import make_env
+@pytest.fixture(scope="module")
+def goal_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two goal episodes of tabletop-push, collected as `ghvae collect --policy goal` does."""
+    from ghvae.data.collect import collect_dataset
 
-    env = make_env("tabletop-push", resolution=resolution, num_objects=1, seed=0)
-
-    def go(target: np.ndarray, steps: int) -> None:
-        for _ in range(steps):
-            delta = (target - env.ee_state()[:3]) / 0.04
-            env.step(np.array([*np.clip(delta, -1, 1), 1.0]))  # gripper closed: a blunt pusher
-
-    tasks, seed = [], 100
-    try:
-        while len(tasks) < count:
-            seed += 1
-            env.reset(seed=seed)
-            name = env.active_objects()[0]
-            obj = env.object_positions()[name]
-            if not (obj[1] < 0.05 and abs(obj[0]) < 0.1):
-                continue
-            toward_camera = np.array([0.0, -1.0])
-            behind = obj[:2] - 0.07 * toward_camera
-            go(np.array([*behind, 0.1]), 6)
-            go(np.array([*behind, 0.015]), 4)
-            start = env.get_physics_state()
-            go(np.array([*(obj[:2] + 0.01 * toward_camera), 0.015]), 4)
-            moved = env.object_positions()
-            tasks.append(
-                SimpleNamespace(
-                    episode_index=len(tasks),
-                    start_state=start,
-                    goal_image=env.render_frame(),
-                    goal_positions=moved,
-                    moved_objects=[name],
-                    env="tabletop-push",
-                    env_kwargs={"num_objects": 1},
-                    moved=float(np.linalg.norm(moved[name][:2] - obj[:2])),
-                )
-            )
-    finally:
-        env.close()
-    return tasks
+    root = tmp_path_factory.mktemp("goal") / "tabletop-goal"
+    collect_dataset("tabletop-push", root, 2, steps=12, policy="goal", resolution=32, progress=False)
+    return root
 
 
-def test_oracle_beats_random_on_real_tabletop_push_tasks() -> None:
-    tasks = tabletop_tasks(2)
-    assert all(t.moved > 0.03 for t in tasks)  # the scripted pushes moved the objects
+def test_oracle_beats_random_on_real_tabletop_push_tasks(goal_dataset: Path) -> None:
+    tasks = load_tasks(goal_dataset)
+    assert len(tasks) == 2 and all(t.moved_objects for t in tasks)  # the scripted pushes moved objects
     planner = PlannerConfig(samples=40)
     results = {}
     for name in ("oracle", "random"):
@@ -428,8 +409,8 @@ def test_oracle_beats_random_on_real_tabletop_push_tasks() -> None:
     assert oracle["replan_seconds"] > 0 and oracle["distribution"]["source"] == "uniform"
 
 
-def test_worker_rejects_a_task_that_moved_nothing() -> None:
-    task = tabletop_tasks(1)[0]
+def test_worker_rejects_a_task_that_moved_nothing(goal_dataset: Path) -> None:
+    task = load_tasks(goal_dataset)[0]
     task.moved_objects = []
     worker = _Worker(PlanSpec(model="random", env="tabletop-push", max_steps=2))
     try:
@@ -457,16 +438,6 @@ def test_cli_asks_for_exactly_one_model(capsys: pytest.CaptureFixture, tiny_chec
     assert main(["eval", "plan", "--tasks", "x"]) == 2
 
 
-@pytest.fixture(scope="module")
-def goal_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Two goal episodes of tabletop-push, collected as `ghvae collect --policy goal` does."""
-    from ghvae.data.collect import collect_dataset
-
-    root = tmp_path_factory.mktemp("goal") / "tabletop-goal"
-    collect_dataset("tabletop-push", root, 2, steps=20, policy="goal", resolution=32, progress=False)
-    return root
-
-
 def test_eval_plan_command_reports_the_json_fields_and_records_trials(
     goal_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
@@ -479,7 +450,6 @@ def test_eval_plan_command_reports_the_json_fields_and_records_trials(
     stored = json.loads(out.read_text())
     for key in ("success_rate", "stderr", "trials", "mean_final_distance", "replan_seconds"):
         assert key in printed and printed[key] == stored[key]
-    from ghvae.data.tasks import load_tasks
 
     tasks = load_tasks(goal_dataset)
     assert stored["trials"] == len(tasks) >= 1 and stored["env"] == "tabletop-push"

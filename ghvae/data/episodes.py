@@ -72,6 +72,7 @@ def run_episode(env: SimEnv, spec: EpisodeSpec) -> EpisodeRecord:
     reset_seed, rng = episode_generators(spec.seed, spec.index)
     env.reset(seed=reset_seed)
     policy = make_policy(spec.policy, env, rng, spec.steps)
+    policy.setup()
     n = spec.steps + 1
     slots = len(env.object_names)
     record = EpisodeRecord(

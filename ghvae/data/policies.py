@@ -13,9 +13,11 @@ Scripted steps get Gaussian noise (sigma 0.25) and, with probability 0.1, a unif
 phase that has not reached its target after 6 steps (another object or a wall in the way) moves on.
 Environments without a known workspace and step size (generic gymnasium ids) get the random mode only.
 
-goal: one clean scripted push of one object by 8-15 cm, toward a target that stays inside the objects'
-region, then a lift away so the final frame shows where the object ended: that frame is the goal image
-of a planning task, the first frame's physics state its start.
+goal: one clean scripted push of one object by 6-10 cm toward a target inside the objects' region, in
+a direction within 70 degrees of the camera's (pushed from its far side, the object is never hidden),
+along a path no other object is near. The hand first moves, unrecorded, to table height just behind the object (`setup`), so the recorded episode
+is the push alone: its first frame's physics state is a planning task's start, its last frame (the hand
+resting against the pushed object) the goal image.
 """
 
 from __future__ import annotations
@@ -30,6 +32,12 @@ HOVER = 0.07  # metres above an object's centre when travelling
 NOISE = 0.25
 EPSILON = 0.1
 PHASE_STEPS = 6
+GOAL_DISTANCE = (0.06, 0.10)  # metres a goal episode pushes its object
+BEHIND = 0.065  # fingertip distance behind the object's centre where a goal episode starts
+CONTACT = 0.035  # fingertip distance behind the object's centre while pushing it
+SETUP_STEPS = 30  # unrecorded steps to reach the start pose
+TOWARD_CAMERA = np.radians(70)  # largest angle between a goal push and the direction to the camera
+CLEARANCE = 0.08  # least distance from another object's centre to the path of a goal push
 
 
 class _Scripted:
@@ -90,6 +98,9 @@ class ExplorePolicy(_Scripted):
         self.timer = 0
         self.push_goal: np.ndarray | None = None  # fixed when the push starts
         self.carry_goal: np.ndarray | None = None  # fixed when the lift starts
+
+    def setup(self) -> None:
+        """Exploration records from the reset pose: nothing to do before the first frame."""
 
     def _random_action(self) -> np.ndarray:
         if self.rng.random() < 0.2:
@@ -162,48 +173,61 @@ class GoalPolicy(_Scripted):
         objects = self.objects()
         if not objects:
             raise GhvaeError(f"{env.name} has no free-joint objects to move for a goal episode")
-        self.target_name = str(rng.choice(sorted(objects)))
-        obj = objects[self.target_name]
-        # Objects' region: the workspace box shrunk by a margin; a target direction that stays inside it.
+        # An object and a direction such that: the target stays inside the objects' region (the workspace
+        # shrunk by a margin); the start pose behind the object is reachable; the push points towards the
+        # camera (within TOWARD_CAMERA), so the hand works from the object's far side and never hides it;
+        # and no other object lies within CLEARANCE of the hand's path, so only the pushed one moves.
         margin = 0.04
         lo, hi = self.low[:2] + margin, self.high[:2] - margin
-        for _ in range(64):
-            angle = rng.uniform(-np.pi, np.pi)
+        view = env.view_direction()
+        toward_camera = 0.0 if view is None else float(np.arctan2(-view[1], -view[0]))
+        spread = np.pi if view is None else TOWARD_CAMERA
+        for _ in range(256):
+            self.target_name = str(rng.choice(sorted(objects)))
+            obj = objects[self.target_name]
+            angle = toward_camera + rng.uniform(-spread, spread)
             self.direction = np.array([np.cos(angle), np.sin(angle), 0.0])
-            self.distance = rng.uniform(0.08, 0.15)
+            self.distance = rng.uniform(*GOAL_DISTANCE)
             goal = obj[:2] + self.direction[:2] * self.distance
-            pre = obj[:2] - self.direction[:2] * 0.08
+            pre = obj[:2] - self.direction[:2] * BEHIND
+            others = [p[:2] for name, p in objects.items() if name != self.target_name]
             if (
                 np.all(goal >= lo)
                 and np.all(goal <= hi)
                 and np.all(pre >= self.low[:2])
                 and np.all(pre <= self.high[:2])
+                and all(_segment_distance(p, pre, goal) >= CLEARANCE for p in others)
             ):
                 break
-        self.goal = np.array([*(obj[:2] + self.direction[:2] * self.distance), obj[2]])
-        self.retreat: np.ndarray | None = None
-        self.t = 0
+        self.goal = np.array([*goal, obj[2]])
+
+    def setup(self) -> None:
+        """Bring the hand, unrecorded, to table height behind the object: the task starts in contact
+        range, so what a planner must find is the push, not a long approach the goal image says nothing
+        about."""
+        for _ in range(SETUP_STEPS):
+            obj = self.objects()[self.target_name]
+            behind = obj - self.direction * BEHIND
+            if self.phase == 0:
+                move, done = self.toward(behind + [0, 0, HOVER], tolerance=0.015)
+            else:
+                move, done = self.toward(np.array([*behind[:2], obj[2]]), tolerance=0.008)
+                if done:
+                    return
+            if done:
+                self.phase = 1
+            self.env.step(np.array([*move, 1.0], dtype=np.float32))
 
     def act(self) -> np.ndarray:
-        self.t += 1
-        obj = self.objects()[self.target_name]
-        remaining = self.steps - self.t
-        if self.phase < 3 and remaining < 2:
-            self.phase, self._in_phase = 3, 0  # keep the last steps to lift clear of the object
-        if self.phase == 0:
-            move, done = self.toward(obj - self.direction * 0.08 + [0, 0, HOVER], tolerance=0.02)
-        elif self.phase == 1:
-            move, done = self.toward(np.array([*self.ee()[:2], obj[2]]), tolerance=0.012)
-        elif self.phase == 2:
-            move, done = self.toward(self.goal - self.direction * 0.035, tolerance=0.01)
-        elif self.phase == 3:
-            if self.retreat is None:
-                self.retreat = self.ee() - self.direction * 0.05 + [0, 0, 0.1]
-            move, done = self.toward(self.retreat, tolerance=0.02)
-        else:
-            return np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32)
-        self.advance(done)
+        """Push until the fingers rest where the object's far side reaches the target, then stay there:
+        the goal image shows the hand at the end of the push, as a planner's last frame would."""
+        move, _ = self.toward(self.goal - self.direction * CONTACT, tolerance=0.005)
         return np.array([*move, 1.0], dtype=np.float32)
+
+
+def _segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    t = np.clip(np.dot(point - a, b - a) / max(float(np.dot(b - a, b - a)), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(point - (a + t * (b - a))))
 
 
 def make_policy(name: str, env: SimEnv, rng: np.random.Generator, steps: int) -> ExplorePolicy | GoalPolicy:

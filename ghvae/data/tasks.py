@@ -4,6 +4,10 @@ A goal episode (`ghvae collect --policy goal`) is a scripted move of one object;
 the first frame's physics state (exact, float64), and make the scene look like the last frame (the goal
 image), i.e. bring the objects that moved to where they ended (the goal positions). With
 `policy="any"`, any episode in which an object moved at least `min_distance` is a task.
+
+An object counts as moved (and is judged) from the dataset's moved threshold (1 cm); an episode is a task
+only if one object moved at least `min_distance` (default 4 cm, above the trials' 3 cm tolerance), so
+that leaving the scene alone never solves one.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from ghvae.data.meta import read_meta
 from ghvae.errors import DataError
 
 POSES_KEY = "observation.object_poses"
+MIN_TASK_DISTANCE = 0.04
 MASK_KEY = "observation.object_mask"
 
 
@@ -88,14 +93,15 @@ def load_tasks(
     """Planning tasks of a collected dataset, in episode order.
 
     policy "goal": the goal-policy episodes; "any": every episode. Either way an episode in which no
-    object moved at least `min_distance` (default: the dataset's moved threshold, 1 cm) is left out, with
-    a warning that counts them. The goal image is the last frame as stored (decoded from the video).
+    object moved at least `min_distance` is left out, with a warning that counts them. The goal image is
+    the last frame as stored (decoded from the video).
     """
     if policy not in ("goal", "any"):
         raise DataError(f"policy must be 'goal' or 'any', got {policy!r}")
     layout = open_layout(root)
     meta = _require_collected(layout)
-    threshold = float(meta.get("moved_threshold", 0.01) if min_distance is None else min_distance)
+    threshold = float(meta.get("moved_threshold", 0.01))
+    min_distance = MIN_TASK_DISTANCE if min_distance is None else float(min_distance)
     image_key = meta["image_key"]
     physics_key = meta.get("physics_key", "observation.physics_state")
     cols = read_columns(layout, [physics_key, POSES_KEY, MASK_KEY, "task_index"])
@@ -110,8 +116,8 @@ def load_tasks(
         if policy == "goal" and task_names.get(int(cols["task_index"][info.start])) != "goal":
             continue
         poses, mask = cols[POSES_KEY][r], cols[MASK_KEY][r][0]
-        moved = moved_objects(poses, mask, names, threshold)
-        if not moved:
+        moved = moved_objects(poses, mask, names, min(threshold, min_distance))
+        if not moved_objects(poses, mask, names, min_distance):
             unmoved += 1
             continue
         xyz = poses.reshape(info.length, len(names), 7)[:, :, :3].astype(np.float64)
@@ -133,7 +139,7 @@ def load_tasks(
         )
     if unmoved:
         warnings.warn(
-            f"{unmoved} {policy} episodes of {layout.source} moved no object {threshold:g} m or more and are "
+            f"{unmoved} {policy} episodes of {layout.source} moved no object {min_distance:g} m or more and are "
             "not planning tasks",
             stacklevel=2,
         )

@@ -237,6 +237,15 @@ class SimEnv:
     def ee_step(self) -> float | None:
         return self.backend.ee_step
 
+    def view_direction(self) -> np.ndarray | None:
+        """Unit vector in the table plane along which the camera looks (None for the free camera or a
+        camera looking straight down): scripted pushes keep the hand on the object's far side with it."""
+        if self.camera_id < 0:
+            return None
+        forward = -self.data.cam_xmat[self.camera_id].reshape(3, 3)[:, 2]  # MuJoCo cameras look along -z
+        norm = float(np.linalg.norm(forward[:2]))
+        return forward[:2] / norm if norm > 1e-6 else None
+
     @property
     def workspace(self) -> tuple[np.ndarray, np.ndarray] | None:
         return self.backend.workspace

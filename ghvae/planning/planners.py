@@ -33,6 +33,9 @@ class PlannerConfig:
     elites: int = 14  # CEM: sequences the distribution is refitted to
     min_std: float = 0.05  # CEM: floor of the refitted std, as a fraction of the action range
     momentum: float = 0.1  # CEM: weight of the previous mean/std in each refit
+    # Not in the paper: make one of the sequences "hold still" (zero actions), so that once no sampled
+    # sequence is predicted to beat staying put, the planner stays instead of disturbing the scene.
+    hold: bool = False
 
     def validate(self) -> PlannerConfig:
         if self.kind not in PLANNERS:
@@ -92,6 +95,13 @@ def _horizon(config: PlannerConfig, max_length: int | None) -> int:
     return config.horizon if max_length is None else max(1, min(config.horizon, int(max_length)))
 
 
+def _with_hold(actions: np.ndarray, config: PlannerConfig, distribution: ActionDistribution) -> np.ndarray:
+    """The sampled sequences, the last one replaced by holding still when `config.hold`."""
+    if config.hold:
+        actions[-1] = distribution.hold(actions.shape[1])
+    return actions
+
+
 class RandomShooting:
     """Appendix B.2: sample N sequences, predict them in one call, execute the best (b*, T*) prefix."""
 
@@ -102,7 +112,9 @@ class RandomShooting:
         self, rollout: Rollout, goal: torch.Tensor, rng: np.random.Generator, max_length: int | None = None
     ) -> Plan:
         c = self.config
-        actions = self.distribution.sample(rng, (c.samples, _horizon(c, max_length)))
+        actions = _with_hold(
+            self.distribution.sample(rng, (c.samples, _horizon(c, max_length))), c, self.distribution
+        )
         frames = rollout(actions)
         b, t, cost = _best_prefix(l1_cost(frames, goal))
         return Plan(actions[b, :t].copy(), frames[b].detach().cpu(), cost, 1, b, t)
@@ -129,7 +141,7 @@ class CEM:
         floor = c.min_std * (d.high - d.low)
         best: Plan | None = None
         for _ in range(c.iterations):
-            actions = d.sample(rng, (c.samples, horizon), mean=mean, std=std, gripper_p=p)
+            actions = _with_hold(d.sample(rng, (c.samples, horizon), mean=mean, std=std, gripper_p=p), c, d)
             frames = rollout(actions)
             costs = l1_cost(frames, goal)
             b, t, cost = _best_prefix(costs)

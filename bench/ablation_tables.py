@@ -1,0 +1,105 @@
+"""The README's ablation tables from a finished `ghvae submit jobs/ablations.yaml` sweep.
+
+    uv run python bench/ablation_tables.py [--runs-dir runs] [--name ablations]
+
+Reads the newest sweep of that plan name from the run store: every trained model's validation terms and
+rollout metrics (best of N samples, mean ± standard error over held-out windows), each stage's peak
+memory, and the planning results (success ± standard error over trials). Prints Markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from orchestrator.store import Store
+from profiling.sources import estimate_stage, find_stages
+
+
+def _result(job: dict[str, Any]) -> dict[str, Any]:
+    path = Path(job["work_dir"]) / "result.json"
+    return json.loads(path.read_text()) if job["state"] == "done" and path.is_file() else {}
+
+
+def _member(overrides: dict[str, Any]) -> str:
+    if overrides.get("model.preset", "").startswith("svg"):
+        return "SVG'"
+    if overrides.get("model.prior") == "uniform":
+        return "GHVAE, uniform prior"
+    if overrides.get("stages.mode") == "end-to-end":
+        return "GHVAE, end to end from scratch"
+    return "GHVAE"
+
+
+def newest_sweep(store: Store, name: str) -> list[dict[str, Any]]:
+    runs = [r for r in store.runs() if r["name"] == name]
+    if not runs:
+        raise SystemExit(f"no run named {name!r} in {store.runs_dir}: submit jobs/{name}.yaml first")
+    stamp = max(r["id"].rsplit("-", 1)[0] for r in runs)
+    return sorted((r for r in runs if r["id"].rsplit("-", 1)[0] == stamp), key=lambda r: r["id"])
+
+
+def tables(store: Store, name: str) -> str:
+    sweep = newest_sweep(store, name)
+    models, plans, seen = [], [], set()
+    for run in sweep:
+        member = _member(json.loads(run["overrides"] or "{}"))
+        jobs = {j["id"]: j for j in store.jobs(run["id"])}
+        estimated = {
+            r.directory.name: estimate_stage(r).peak_bytes for r in find_stages(store.runs_dir / run["id"])
+        }
+        for job_id, job in jobs.items():
+            if job["kind"] == "eval-video":
+                trained = jobs[job["deps"][0]]
+                train, video = _result(trained), _result(job)
+                what = {"finetune": "greedy + end-to-end fine-tuning", "train-e2e": "end to end"}.get(
+                    trained["id"], f"greedy, K = {trained['module']}"
+                )
+                if (member, what) in seen or not video:
+                    continue
+                seen.add((member, what))
+                steps = f"{train.get('steps')} × {trained['spec'].get('batch_size')}"
+                models.append(
+                    f"| {member} | {what} | {trained['module']} | {steps} | {train.get('val_mse', float('nan')):.5f} "
+                    f"| {video['psnr']:.2f} ± {video['psnr_stderr']:.2f} | {video['ssim']:.3f} ± {video['ssim_stderr']:.3f} "
+                    f"| {estimated.get(Path(trained['work_dir']).name, 0) / 1e6:.0f} "
+                    f"| {(trained['peak_memory'] or 0) / 2**30:.2f} |"
+                )
+            elif job["kind"] == "eval-plan" and (result := _result(job)):
+                label = job_id.rsplit("-", 1)[-1]
+                label = member if label == "checkpoint" else f"reference: {label}"
+                if label in seen:
+                    continue
+                seen.add(label)
+                plans.append(
+                    f"| {label} | {result['success_rate']:.0%} ± {result['stderr']:.0%} | {result['trials']} "
+                    f"| {result['mean_final_distance'] * 100:.1f} (from {result['mean_initial_distance'] * 100:.1f}) "
+                    f"| {result['replan_seconds']:.1f} |"
+                )
+    out = [
+        f"Sweep `{sweep[0]['id'].rsplit('-', 1)[0]}-*` ({len(sweep)} runs).",
+        "",
+        "| model | training | K | steps × batch | val MSE (teacher forced) | rollout PSNR (dB) | rollout SSIM "
+        "| step peak, estimated (MB) | process peak RSS (GiB) |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *models,
+        "",
+        "| planner's model | success | trials | final distance (cm) | s per re-plan |",
+        "|---|---|---|---|---|",
+        *plans,
+    ]
+    return "\n".join(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs-dir", type=Path, default=Path("runs"))
+    parser.add_argument("--name", default="ablations")
+    args = parser.parse_args()
+    print(tables(Store(args.runs_dir), args.name))
+
+
+if __name__ == "__main__":
+    main()
