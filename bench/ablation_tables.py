@@ -34,11 +34,18 @@ def _member(overrides: dict[str, Any]) -> str:
 
 
 def newest_sweep(store: Store, name: str) -> list[dict[str, Any]]:
+    """The runs of the newest submission of plan `name`: its members share the plan text and were created
+    within a minute of each other."""
     runs = [r for r in store.runs() if r["name"] == name]
     if not runs:
         raise SystemExit(f"no run named {name!r} in {store.runs_dir}: submit jobs/{name}.yaml first")
-    stamp = max(r["id"].rsplit("-", 1)[0] for r in runs)
-    return sorted((r for r in runs if r["id"].rsplit("-", 1)[0] == stamp), key=lambda r: r["id"])
+    newest = max(runs, key=lambda r: r["created"])
+    members = [
+        r
+        for r in runs
+        if r["plan_yaml"] == newest["plan_yaml"] and abs(r["created"] - newest["created"]) < 60
+    ]
+    return sorted(members, key=lambda r: r["id"])
 
 
 def tables(store: Store, name: str) -> str:
@@ -79,7 +86,7 @@ def tables(store: Store, name: str) -> str:
                     f"| {result['replan_seconds']:.1f} |"
                 )
     out = [
-        f"Sweep `{sweep[0]['id'].rsplit('-', 1)[0]}-*` ({len(sweep)} runs).",
+        f"Runs {', '.join(f'`{r["id"]}`' for r in sweep)}.",
         "",
         "| model | training | K | steps × batch | val MSE (teacher forced) | rollout PSNR (dB) | rollout SSIM "
         "| step peak, estimated (MB) | process peak RSS (GiB) |",
