@@ -48,8 +48,14 @@ def newest_sweep(store: Store, name: str) -> list[dict[str, Any]]:
     return sorted(members, key=lambda r: r["id"])
 
 
+MEMBER_ORDER = ["GHVAE", "GHVAE, end to end from scratch", "GHVAE, uniform prior", "SVG'"]
+
+
 def tables(store: Store, name: str) -> str:
-    sweep = newest_sweep(store, name)
+    sweep = sorted(
+        newest_sweep(store, name),
+        key=lambda r: MEMBER_ORDER.index(_member(json.loads(r["overrides"] or "{}"))),
+    )
     models, plans, seen = [], [], set()
     for run in sweep:
         member = _member(json.loads(run["overrides"] or "{}"))
@@ -95,7 +101,7 @@ def tables(store: Store, name: str) -> str:
         "",
         "| planner's model | success | trials | final distance (cm) | s per re-plan |",
         "|---|---|---|---|---|",
-        *plans,
+        *sorted(plans, key=lambda row: row.startswith("| reference")),
     ]
     return "\n".join(out)
 
