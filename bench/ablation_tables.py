@@ -29,8 +29,14 @@ def _member(overrides: dict[str, Any]) -> str:
     if overrides.get("model.prior") == "uniform":
         return "GHVAE, uniform prior"
     if overrides.get("stages.mode") == "end-to-end":
-        return "GHVAE, end to end from scratch"
+        return "GHVAE, end to end"
     return "GHVAE"
+
+
+def _training(job: dict[str, Any]) -> str:
+    """How the model of a train/finetune job was trained, as the tables say it."""
+    named = {"finetune": "greedy + end-to-end fine-tuning", "train-e2e": "from scratch"}
+    return named.get(job["id"], f"greedy, K = {job['module']}")
 
 
 def newest_sweep(store: Store, name: str) -> list[dict[str, Any]]:
@@ -48,7 +54,7 @@ def newest_sweep(store: Store, name: str) -> list[dict[str, Any]]:
     return sorted(members, key=lambda r: r["id"])
 
 
-MEMBER_ORDER = ["GHVAE", "GHVAE, end to end from scratch", "GHVAE, uniform prior", "SVG'"]
+MEMBER_ORDER = ["GHVAE", "GHVAE, end to end", "GHVAE, uniform prior", "SVG'"]
 
 
 def tables(store: Store, name: str) -> str:
@@ -67,9 +73,7 @@ def tables(store: Store, name: str) -> str:
             if job["kind"] == "eval-video":
                 trained = jobs[job["deps"][0]]
                 train, video = _result(trained), _result(job)
-                what = {"finetune": "greedy + end-to-end fine-tuning", "train-e2e": "end to end"}.get(
-                    trained["id"], f"greedy, K = {trained['module']}"
-                )
+                what = _training(trained)
                 if (member, what) in seen or not video:
                     continue
                 seen.add((member, what))
@@ -82,7 +86,11 @@ def tables(store: Store, name: str) -> str:
                 )
             elif job["kind"] == "eval-plan" and (result := _result(job)):
                 label = job_id.rsplit("-", 1)[-1]
-                label = member if label == "checkpoint" else f"reference: {label}"
+                label = (
+                    f"{member}, {_training(jobs[job['deps'][0]])}"
+                    if label == "checkpoint"
+                    else f"reference: {label}"
+                )
                 if label in seen:
                     continue
                 seen.add(label)
