@@ -25,8 +25,8 @@ from ghvae.data.meta import read_meta
 from ghvae.errors import DataError
 
 POSES_KEY = "observation.object_poses"
-MIN_TASK_DISTANCE = 0.04
 MASK_KEY = "observation.object_mask"
+MIN_TASK_DISTANCE = 0.04  # metres an object must move for an episode to be a task
 
 
 @dataclass
