@@ -14,13 +14,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-from orchestrator.store import Store
+from orchestrator.store import Store, job_result
 from profiling.sources import estimate_stage, find_stages
 
 
 def _result(job: dict[str, Any]) -> dict[str, Any]:
-    path = Path(job["work_dir"]) / "result.json"
-    return json.loads(path.read_text()) if job["state"] == "done" and path.is_file() else {}
+    return (job_result(job) or {}) if job["state"] == "done" else {}
 
 
 def _member(overrides: dict[str, Any]) -> str:

@@ -9,7 +9,7 @@ from typing import Any
 
 import yaml
 
-from ghvae.errors import GhvaeError
+from ghvae.errors import GhvaeError, check_known_fields
 
 
 @dataclass(frozen=True)
@@ -74,21 +74,13 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         data = dict(data)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known - {"num_modules"}
-        if unknown:
-            raise GhvaeError(f"model config: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        check_known_fields(cls, data, "model config", also=["num_modules"])
         data.pop("num_modules", None)
         modules = []
         for i, spec in enumerate(data.get("modules", ())):
             if not isinstance(spec, dict):
                 raise GhvaeError(f"model.modules[{i}] must be a mapping, got {type(spec).__name__}")
-            spec_fields = {f.name for f in dataclasses.fields(ModuleSpec)}
-            bad = set(spec) - spec_fields
-            if bad:
-                raise GhvaeError(
-                    f"model.modules[{i}]: unknown field(s) {sorted(bad)}; known: {sorted(spec_fields)}"
-                )
+            check_known_fields(ModuleSpec, spec, f"model.modules[{i}]")
             modules.append(ModuleSpec(**spec))
         data["modules"] = tuple(modules)
         config = cls(**data)

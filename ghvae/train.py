@@ -8,7 +8,6 @@ memory profiler.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import shutil
@@ -35,7 +34,7 @@ from ghvae.distributed import (
     replicas_identical,
     shutdown,
 )
-from ghvae.errors import GhvaeError, NonFiniteLossError
+from ghvae.errors import GhvaeError, NonFiniteLossError, check_known_fields
 from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import peak_memory
 from ghvae.model import GHVAE, StepOptions
@@ -72,10 +71,7 @@ class StageConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StageConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise GhvaeError(f"stage config: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        check_known_fields(cls, data, "stage config")
         missing = {"output", "model", "data"} - set(data)
         if missing:
             raise GhvaeError(f"stage config: missing field(s) {sorted(missing)}")

@@ -7,7 +7,6 @@ report: that is why it lives in the command line, the one layer that may import 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -25,11 +24,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--runs-dir", type=Path, default=Path("runs"))
     p.add_argument("--out", type=Path, default=None, help="also write a small JSON result here (report jobs)")
     p.set_defaults(func=report_command)
-
-
-def _result(job: dict[str, Any]) -> dict[str, Any] | None:
-    path = Path(job["work_dir"]) / "result.json"
-    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def _link(target: Path, run_dir: Path) -> str:
@@ -88,7 +82,7 @@ def memory_section(run_dir: Path, out_dir: Path) -> list[str]:
 
 
 def build_report(run_id: str, runs_dir: Path) -> Path:
-    from orchestrator.store import Store
+    from orchestrator.store import Store, job_result
 
     store = Store(runs_dir)
     run = store.run(run_id)
@@ -123,7 +117,7 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
 
     videos = {}
     for job in jobs:
-        if job["kind"] == "eval-video" and (result := _result(job)):
+        if job["kind"] == "eval-video" and (result := job_result(job)):
             model_job = job["deps"][0]
             videos[model_job] = (job, result)
     lines += [
@@ -135,7 +129,7 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
     ]
     rows, pictures = [], []
     for job in jobs:
-        if job["kind"] not in ("train", "finetune") or not (result := _result(job)):
+        if job["kind"] not in ("train", "finetune") or not (result := job_result(job)):
             continue
         video = videos.get(job["id"], (None, {}))[1]
         rows.append(
@@ -166,7 +160,7 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
     )
     lines += ["", *pictures]
 
-    plans = [(j, r) for j in jobs if j["kind"] == "eval-plan" and (r := _result(j))]
+    plans = [(j, r) for j in jobs if j["kind"] == "eval-plan" and (r := job_result(j))]
     if plans:
         lines += [
             "## Planning",

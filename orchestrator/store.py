@@ -157,6 +157,12 @@ class Store:
             db.execute("DELETE FROM claims WHERE key = ? AND pid = ?", (key, os.getpid()))
 
 
+def job_result(job: dict[str, Any]) -> dict[str, Any] | None:
+    """What a finished job wrote to its work directory's result.json (None while it has none)."""
+    path = Path(job["work_dir"]) / "result.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def _alive(pid: int | None) -> bool:
     if not pid:
         return False

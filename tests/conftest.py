@@ -1,8 +1,9 @@
-"""Shared fixtures: small synthetic data and a tiny stage config builder."""
+"""Shared fixtures: small synthetic data, a tiny stage config builder and a tiny checkpoint."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -24,3 +25,18 @@ SYNTHETIC = {
 @pytest.fixture
 def synthetic_data() -> dict:
     return dict(SYNTHETIC)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 1-module tiny GHVAE checkpoint (untrained weights: these tests need the predict call, not skill)."""
+    from ghvae.build import build_model
+    from ghvae.checkpoint import save_checkpoint
+    from ghvae.config import load_model_config
+
+    torch.manual_seed(0)
+    model = build_model(load_model_config("tiny", num_modules=1))
+    model.actions.set_stats([0.0, 0.0, 0.0, 0.5], [0.5, 0.5, 0.5, 0.5])  # a {0, 1} gripper
+    path = tmp_path_factory.mktemp("tiny") / "model"
+    save_checkpoint(path, model, {"stage": 1, "context": 2})
+    return path

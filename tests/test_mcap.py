@@ -64,6 +64,20 @@ def header(t: int) -> dict:
     return {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": "cam"}
 
 
+def raw_image(rgb: np.ndarray, encoding: str) -> tuple[int, bytes]:
+    """(row step, bytes) of a sensor_msgs/Image in `encoding`; bgr8 rows are padded to a wider step, and
+    any other encoding gets 2 bytes a pixel of zeros (a format the importer must refuse)."""
+    if encoding == "rgb8":
+        return W * 3, rgb.tobytes()
+    if encoding == "bgr8":
+        padded = np.zeros((H, W * 3 + 8), np.uint8)
+        padded[:, : W * 3] = rgb[:, :, ::-1].reshape(H, -1)
+        return W * 3 + 8, padded.tobytes()
+    if encoding == "mono8":
+        return W, rgb[:, :, 0].tobytes()
+    return W * 2, bytes(H * W * 2)
+
+
 def write_ros2(
     path: Path, n: int = 6, image_rate: int = 10, action_rate: int = 10, raw: str | None = None
 ) -> None:
@@ -78,48 +92,9 @@ def write_ros2(
         for k in range(n):
             t = BASE + k * 10**9 // image_rate
             rgb = frame(k)
-            if raw == "rgb8":
-                msg = {
-                    "header": header(t),
-                    "height": H,
-                    "width": W,
-                    "encoding": "rgb8",
-                    "is_bigendian": 0,
-                    "step": W * 3,
-                    "data": rgb.tobytes(),
-                }
-            elif raw == "bgr8":  # rows padded to a wider step
-                padded = np.zeros((H, W * 3 + 8), np.uint8)
-                padded[:, : W * 3] = rgb[:, :, ::-1].reshape(H, -1)
-                msg = {
-                    "header": header(t),
-                    "height": H,
-                    "width": W,
-                    "encoding": "bgr8",
-                    "is_bigendian": 0,
-                    "step": W * 3 + 8,
-                    "data": padded.tobytes(),
-                }
-            elif raw == "mono8":
-                msg = {
-                    "header": header(t),
-                    "height": H,
-                    "width": W,
-                    "encoding": "mono8",
-                    "is_bigendian": 0,
-                    "step": W,
-                    "data": rgb[:, :, 0].tobytes(),
-                }
-            elif raw:
-                msg = {
-                    "header": header(t),
-                    "height": H,
-                    "width": W,
-                    "encoding": raw,
-                    "is_bigendian": 0,
-                    "step": W * 2,
-                    "data": bytes(H * W * 2),
-                }
+            if raw:
+                msg = {"header": header(t), "height": H, "width": W, "encoding": raw, "is_bigendian": 0}
+                msg["step"], msg["data"] = raw_image(rgb, raw)
             else:
                 msg = {"header": header(t), "format": "png", "data": png(rgb)}
             writer.write_message("/camera/image/compressed", image_schema, msg, log_time=t, publish_time=t)

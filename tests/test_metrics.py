@@ -109,27 +109,12 @@ def test_fvd_runs_through_a_torchscript_detector_found_by_its_environment_variab
 
 
 # -- end to end on a tiny model ---------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def tiny_model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 1-module tiny GHVAE checkpoint (untrained weights: these tests need the predict call, not skill)."""
-    from ghvae.build import build_model
-    from ghvae.checkpoint import save_checkpoint
-    from ghvae.config import load_model_config
-
-    torch.manual_seed(0)
-    model = build_model(load_model_config("tiny", num_modules=1))
-    model.actions.set_stats([0.0, 0.0, 0.0, 0.5], [0.5, 0.5, 0.5, 0.5])  # a {0, 1} gripper
-    path = tmp_path_factory.mktemp("tiny-video") / "model"
-    save_checkpoint(path, model, {"stage": 1, "context": 2})
-    return path
-
-
-def test_video_evaluation_scores_best_of_n_and_writes_grids(tiny_model_dir: Path, tmp_path: Path) -> None:
+def test_video_evaluation_scores_best_of_n_and_writes_grids(tiny_checkpoint: Path, tmp_path: Path) -> None:
     from ghvae.checkpoint import load_model
     from ghvae.evaluation import evaluate_video
     from ghvae.synthetic import SyntheticShapes
 
-    model, _ = load_model(tiny_model_dir)
+    model, _ = load_model(tiny_checkpoint)
     data = SyntheticShapes(episodes=24, episode_length=10, resolution=32, context=2, horizon=4, split="val")
     calls = []
     predict = model.predict
@@ -151,12 +136,12 @@ def test_video_evaluation_scores_best_of_n_and_writes_grids(tiny_model_dir: Path
     assert again["psnr"] == many["psnr"] and again["ssim"] == many["ssim"]
 
 
-def test_eval_video_command_writes_the_result_json(tiny_model_dir: Path, tmp_path: Path, capsys) -> None:
+def test_eval_video_command_writes_the_result_json(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
     from ghvae_cli.main import main
 
     run = tmp_path / "run"
     run.mkdir()
-    (run / "run.json").write_text(json.dumps({"final_model": str(tiny_model_dir)}))
+    (run / "run.json").write_text(json.dumps({"final_model": str(tiny_checkpoint)}))
     out = tmp_path / "eval" / "video.json"
     code = main(
         ["eval", "video", str(run), "--dataset", "synthetic:episodes=24,episode_length=10", "--horizon", "4",

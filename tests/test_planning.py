@@ -316,21 +316,6 @@ def test_trial_schedule_cycles_tasks_with_new_seeds() -> None:
 
 
 # -- checkpoints and runs ---------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 1-module tiny GHVAE checkpoint (untrained weights: these tests need the predict call, not skill)."""
-    from ghvae.build import build_model
-    from ghvae.checkpoint import save_checkpoint
-    from ghvae.config import load_model_config
-
-    torch.manual_seed(0)
-    model = build_model(load_model_config("tiny", num_modules=1))
-    model.actions.set_stats([0.0, 0.0, 0.0, 0.5], [0.5, 0.5, 0.5, 0.5])  # a {0, 1} gripper
-    path = tmp_path_factory.mktemp("tiny") / "model"
-    save_checkpoint(path, model, {"stage": 1, "context": 2})
-    return path
-
-
 def test_resolve_checkpoint_takes_a_checkpoint_or_a_run(tmp_path: Path, tiny_checkpoint: Path) -> None:
     assert resolve_checkpoint(tiny_checkpoint) == tiny_checkpoint
     run = tmp_path / "run"

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ghvae.errors import GhvaeError
+from ghvae.errors import GhvaeError, check_known_fields
 from ghvae.planning.actions import ActionDistribution
 
 Rollout = Callable[[np.ndarray], torch.Tensor]
@@ -51,10 +51,7 @@ class PlannerConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PlannerConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise GhvaeError(f"planner config: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        check_known_fields(cls, data, "planner config")
         return cls(**data).validate()
 
     def to_dict(self) -> dict[str, Any]:
