@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -234,8 +236,18 @@ def write_trial_record(
 _WORKER: _Worker | None = None
 
 
+def die_with_parent() -> None:
+    """Make this process end when the one that started it does (killed, out of memory): a trial worker
+    left behind would go on burning a core for nobody. Linux only (prctl PR_SET_PDEATHSIG)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+
+
 def _init_worker(spec: PlanSpec) -> None:
     global _WORKER
+    die_with_parent()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("LP_NUM_THREADS", "1")  # one software-rasteriser thread per trial process

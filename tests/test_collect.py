@@ -12,14 +12,17 @@ import numpy as np
 import pytest
 
 from ghvae.data import collect as collect_module
+from ghvae.data import episodes as episodes_module
 from ghvae.data.collect import PHYSICS_KEY, collect_dataset
-from ghvae.data.episodes import EpisodeSpec, frame_digest, max_displacement, run_episode
+from ghvae.data.episodes import EpisodeSpec, episode_generators, frame_digest, max_displacement, run_episode
 from ghvae.data.frame_cache import decode_all
 from ghvae.data.lerobot_io import open_layout, read_columns
 from ghvae.data.meta import read_meta
+from ghvae.data.policies import BEHIND, REGION_MARGIN, GoalPolicy, NoFeasiblePush
 from ghvae.data.tasks import episode_moved, load_tasks
 from ghvae.data.writer import APPEND_JOURNAL, LeRobotWriter, classify_target
 from ghvae.envs import make_env
+from ghvae.envs.tabletop import WORKSPACE_HIGH, WORKSPACE_LOW
 from ghvae.errors import DataError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -177,6 +180,8 @@ def test_goal_episodes_are_planning_tasks(tmp_path: Path) -> None:
         start, push = task.start_positions[pushed], task.goal_positions[pushed] - task.start_positions[pushed]
         hand = cols["observation.state"][info.start][:3]
         assert hand[2] < 0.04 and np.linalg.norm(hand[:2] - start[:2]) < 0.09
+        region = WORKSPACE_HIGH[:2] - REGION_MARGIN + 0.01  # away from the walls (the bin is centred)
+        assert np.all(np.abs(hand[:2]) <= region)
         assert np.linalg.norm(push[:2]) >= 0.04 and push[1] / np.linalg.norm(push[:2]) < -0.3
         with make_env(task.env, **task.env_kwargs) as env:
             env.set_physics_state(task.start_state)
@@ -308,3 +313,47 @@ def test_cli_collect(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         ["collect", "--env", "NoSuchEnv-v0", "--episodes", "1", "--out", str(tmp_path / "x"), "--quiet"]
     )
     assert code == 2 and "cannot make environment" in capsys.readouterr().err
+
+
+def test_goal_pushes_start_and_end_inside_the_objects_region() -> None:
+    """Both ends of a goal push keep off the walls: a start pose by a wall leaves the 10 cm palm resting
+    on the wall, above the table, and the push misses its object."""
+    lo = WORKSPACE_LOW[:2] + REGION_MARGIN
+    hi = WORKSPACE_HIGH[:2] - REGION_MARGIN
+    redrawn = 0
+    with make_env("tabletop-push") as env:
+        for seed in range(40):
+            env.reset(seed=seed)
+            try:
+                policy = GoalPolicy(env, np.random.default_rng(seed), steps=12)
+            except NoFeasiblePush:  # run_episode draws the next scene
+                redrawn += 1
+                continue
+            obj = env.object_positions()[policy.target_name]
+            start = obj[:2] - policy.direction[:2] * BEHIND
+            for point in (start, policy.goal[:2]):
+                assert np.all(point >= lo - 1e-9) and np.all(point <= hi + 1e-9), (seed, point)
+    assert 0 < redrawn <= 8  # about one scene in ten has no feasible push
+
+
+def test_an_episode_redraws_a_scene_its_policy_cannot_use(monkeypatch: pytest.MonkeyPatch) -> None:
+    real, calls, refuse_all = episodes_module.make_policy, [], [False]
+
+    def picky(name: str, env: object, rng: np.random.Generator, steps: int) -> object:
+        calls.append(name)
+        if len(calls) == 1 or refuse_all[0]:  # the first scene, or every scene, has no feasible push
+            raise NoFeasiblePush("no push here")
+        return real(name, env, rng, steps)
+
+    monkeypatch.setattr(episodes_module, "make_policy", picky)
+    spec = EpisodeSpec(index=0, seed=3, policy="goal", steps=4)
+    with make_env("tabletop-push") as env:
+        record = run_episode(env, spec)
+        assert len(calls) == 2 and record.frames.shape[0] == 5
+        reset_seed, _ = episode_generators(spec.seed, spec.index)
+        env.reset(seed=reset_seed + 1)  # the episode is the second draw's scene
+        active = env.object_mask() > 0.5
+        np.testing.assert_allclose(record.poses[0][active, :3], env.object_poses()[active, :3], atol=2e-3)
+        refuse_all[0] = True
+        with pytest.raises(DataError, match="none of 8 scenes"):
+            run_episode(env, spec)

@@ -4,6 +4,9 @@ the references (oracle beats random), a tiny checkpoint planning repeatably, and
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -173,6 +176,11 @@ def test_with_hold_the_planner_stays_put_once_nothing_sampled_does_better(kind: 
     assert plans[True].cost == 0.0 and plans[True].best_index == 19
     np.testing.assert_array_equal(plans[True].actions[:, :3], 0.0)
     assert set(np.unique(plans[True].actions[:, 3])) <= {-1.0, 1.0}
+    for gripper in (-1.0, 1.0):  # holding keeps the fingers as the last action left them
+        held = make_planner(PlannerConfig(kind=kind, samples=20, hold=True), dist).plan(
+            brightness_rollout, goal, np.random.default_rng(0), last=np.array([0.3, 0.0, 0.0, gripper])
+        )
+        np.testing.assert_array_equal(held.actions[:, 3], gripper)
 
 
 def test_cem_refines_beyond_one_round_of_shooting_and_uses_one_call_per_round() -> None:
@@ -471,3 +479,51 @@ def test_the_svg_baseline_plans_through_the_same_predict_call(tmp_path: Path) ->
     history = History([torch.rand(3, 32, 32)], [])
     frames = predictor.rollout(history, np.zeros((10, 3, 4), np.float32), np.random.default_rng(0))
     assert frames.shape == (10, 3, 3, 32, 32) and frames.min() >= 0 and frames.max() <= 1
+
+
+def test_parallel_trials_repeat_the_single_process_results(goal_dataset: Path) -> None:
+    tasks = load_tasks(goal_dataset)
+    spec = PlanSpec(model="random", env="tabletop-push", max_steps=6, seed=5)
+    one = evaluate_planning(spec, tasks, workers=1, progress=False)
+    two = evaluate_planning(spec, tasks, workers=2, progress=False)
+    assert two["workers"] == 2 and len(two["results"]) == len(one["results"]) == len(tasks)
+    for a, b in zip(one["results"], two["results"], strict=True):
+        assert (a["trial"], a["distances"], a["final_cost"]) == (b["trial"], b["distances"], b["final_cost"])
+
+
+def test_a_trial_worker_ends_when_its_parent_is_killed(tmp_path: Path) -> None:
+    pid_file = tmp_path / "worker.pid"
+    script = (
+        "import os, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from multiprocessing import get_context\n"
+        "from ghvae.evaluation import die_with_parent\n"
+        "def work(path):\n"
+        "    open(path, 'w').write(str(os.getpid())); time.sleep(120)\n"
+        "if __name__ == '__main__':\n"
+        "    pool = ProcessPoolExecutor(1, mp_context=get_context('spawn'), initializer=die_with_parent)\n"
+        f"    pool.submit(work, {str(pid_file)!r}); time.sleep(120)\n"
+    )
+    (tmp_path / "pool.py").write_text(script)  # spawn re-imports the main module: it must be a file
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "pool.py")])
+    try:
+        deadline = time.time() + 60
+        while not pid_file.exists() or not pid_file.read_text():
+            assert time.time() < deadline and parent.poll() is None, "the worker never started"
+            time.sleep(0.2)
+        worker = int(pid_file.read_text())
+        parent.kill()
+        parent.wait()
+        deadline = time.time() + 10
+        while Path(f"/proc/{worker}").exists() and "Z" not in _proc_state(worker):
+            assert time.time() < deadline, "the worker outlived its parent"
+            time.sleep(0.1)
+    finally:
+        parent.kill()
+
+
+def _proc_state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return "gone"

@@ -2,7 +2,8 @@
 
 An episode is a function of (collection seed, global episode index) only, never of which worker ran it
 or how many there were, so a dataset is the same for any --workers, and appending N2 episodes to N1
-gives what collecting N1 + N2 at once gives.
+gives what collecting N1 + N2 at once gives. A scene in which the policy cannot do its part (a goal
+episode without a feasible push) is redrawn from the next reset seed.
 """
 
 from __future__ import annotations
@@ -13,10 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ghvae.data.policies import make_policy
+from ghvae.data.policies import NoFeasiblePush, make_policy
 from ghvae.envs.base import SimEnv
+from ghvae.errors import DataError
 
 MOVED_THRESHOLD = 0.01  # metres: an object "moved" in an episode if it got this far from its start
+SCENE_DRAWS = 8  # scenes (reset seeds reset_seed, reset_seed + 1, ...) an episode may try for its policy
 
 
 @dataclass(frozen=True)
@@ -70,8 +73,18 @@ def max_displacement(poses: np.ndarray, mask: np.ndarray) -> float:
 def run_episode(env: SimEnv, spec: EpisodeSpec) -> EpisodeRecord:
     start = time.perf_counter()
     reset_seed, rng = episode_generators(spec.seed, spec.index)
-    env.reset(seed=reset_seed)
-    policy = make_policy(spec.policy, env, rng, spec.steps)
+    for draw in range(SCENE_DRAWS):
+        env.reset(seed=reset_seed + draw)
+        try:
+            policy = make_policy(spec.policy, env, rng, spec.steps)
+            break
+        except NoFeasiblePush:
+            continue
+    else:
+        raise DataError(
+            f"episode {spec.index}: none of {SCENE_DRAWS} scenes of {env.name} (seed {spec.seed}) allowed a "
+            f"{spec.policy} episode; this environment's layout does not suit the {spec.policy} policy"
+        )
     policy.setup()
     n = spec.steps + 1
     slots = len(env.object_names)

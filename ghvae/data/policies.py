@@ -13,11 +13,12 @@ Scripted steps get Gaussian noise (sigma 0.25) and, with probability 0.1, a unif
 phase that has not reached its target after 6 steps (another object or a wall in the way) moves on.
 Environments without a known workspace and step size (generic gymnasium ids) get the random mode only.
 
-goal: one clean scripted push of one object by 6-10 cm toward a target inside the objects' region, in
-a direction within 70 degrees of the camera's (pushed from its far side, the object is never hidden),
-along a path no other object is near. The hand first moves, unrecorded, to table height just behind the object (`setup`), so the recorded episode
-is the push alone: its first frame's physics state is a planning task's start, its last frame (the hand
-resting against the pushed object) the goal image.
+goal: one clean scripted push of one object by 6-10 cm, from a start pose to a target both inside the
+objects' region, in a direction within 70 degrees of the camera's (pushed from its far side, the object
+is never hidden), along a path no other object is near (about one scene in ten has no such push and is
+redrawn: see `run_episode`). The hand first moves, unrecorded, to table height just behind the object
+(`setup`), so the recorded episode is the push alone: its first frame's physics state is a planning
+task's start, its last frame (the hand resting against the pushed object) the goal image.
 """
 
 from __future__ import annotations
@@ -38,6 +39,11 @@ CONTACT = 0.035  # fingertip distance behind the object's centre while pushing i
 SETUP_STEPS = 30  # unrecorded steps to reach the start pose
 TOWARD_CAMERA = np.radians(70)  # largest angle between a goal push and the direction to the camera
 CLEARANCE = 0.08  # least distance from another object's centre to the path of a goal push
+REGION_MARGIN = 0.04  # the objects' region: the workspace shrunk by this much on every side
+
+
+class NoFeasiblePush(GhvaeError):
+    """The scene leaves no object a push that meets the goal policy's conditions: draw another scene."""
 
 
 class _Scripted:
@@ -173,12 +179,12 @@ class GoalPolicy(_Scripted):
         objects = self.objects()
         if not objects:
             raise GhvaeError(f"{env.name} has no free-joint objects to move for a goal episode")
-        # An object and a direction such that: the target stays inside the objects' region (the workspace
-        # shrunk by a margin); the start pose behind the object is reachable; the push points towards the
+        # An object and a direction such that: the target and the start pose behind the object stay inside
+        # the objects' region (the workspace shrunk by a margin: a start pose by a wall leaves the palm
+        # resting on the wall, above the table, and the push misses); the push points towards the
         # camera (within TOWARD_CAMERA), so the hand works from the object's far side and never hides it;
         # and no other object lies within CLEARANCE of the hand's path, so only the pushed one moves.
-        margin = 0.04
-        lo, hi = self.low[:2] + margin, self.high[:2] - margin
+        lo, hi = self.low[:2] + REGION_MARGIN, self.high[:2] - REGION_MARGIN
         view = env.view_direction()
         toward_camera = 0.0 if view is None else float(np.arctan2(-view[1], -view[0]))
         spread = np.pi if view is None else TOWARD_CAMERA
@@ -194,11 +200,13 @@ class GoalPolicy(_Scripted):
             if (
                 np.all(goal >= lo)
                 and np.all(goal <= hi)
-                and np.all(pre >= self.low[:2])
-                and np.all(pre <= self.high[:2])
+                and np.all(pre >= lo)
+                and np.all(pre <= hi)
                 and all(_segment_distance(p, pre, goal) >= CLEARANCE for p in others)
             ):
                 break
+        else:
+            raise NoFeasiblePush(f"no object of this {env.name} scene can be pushed as a goal episode needs")
         self.goal = np.array([*goal, obj[2]])
 
     def setup(self) -> None:

@@ -113,7 +113,10 @@ def load_tasks(
         if wanted is not None and info.index not in wanted:
             continue
         r = slice(info.start, info.stop)
-        if policy == "goal" and task_names.get(int(cols["task_index"][info.start])) != "goal":
+        if (
+            policy == "goal"
+            and task_names.get(int(np.asarray(cols["task_index"][info.start]).item())) != "goal"
+        ):
             continue
         poses, mask = cols[POSES_KEY][r], cols[MASK_KEY][r][0]
         moved = moved_objects(poses, mask, names, min(threshold, min_distance))

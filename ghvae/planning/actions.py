@@ -53,12 +53,14 @@ class ActionDistribution:
             actions[..., self.gripper] = np.where(closed, self.gripper_values[1], self.gripper_values[0])
         return actions.astype(np.float32)
 
-    def hold(self, length: int) -> np.ndarray:
-        """[length, A] float32 of zero actions (for delta control: stay where you are), with the gripper at
-        its more frequent value so holding does not also open or close the fingers."""
+    def hold(self, length: int, last: np.ndarray | None = None) -> np.ndarray:
+        """[length, A] float32 of zero actions (for delta control: stay where you are). The gripper repeats
+        the `last` executed action's command, so holding does not also open or close the fingers; before
+        any action it takes its more frequent value in the data."""
         actions = np.clip(np.zeros((length, self.dim)), self.low, self.high)
         if self.gripper is not None:
-            actions[:, self.gripper] = self.gripper_values[int(self.gripper_p >= 0.5)]
+            frequent = self.gripper_values[int(self.gripper_p >= 0.5)]
+            actions[:, self.gripper] = frequent if last is None else float(np.asarray(last)[self.gripper])
         return actions.astype(np.float32)
 
     def to_dict(self) -> dict[str, Any]:

@@ -146,7 +146,8 @@ class ForesightController:
         self, history: History, goal: torch.Tensor, rng: np.random.Generator, max_length: int | None = None
     ) -> Plan:
         rollout = lambda actions: self.predictor.rollout(history, actions, rng)  # noqa: E731
-        return self.planner.plan(rollout, goal, rng, max_length)
+        last = history.actions[-1] if history.actions else None
+        return self.planner.plan(rollout, goal, rng, max_length, last)
 
     def close(self) -> None:
         close = getattr(self.predictor, "close", None)

@@ -92,10 +92,12 @@ def _horizon(config: PlannerConfig, max_length: int | None) -> int:
     return config.horizon if max_length is None else max(1, min(config.horizon, int(max_length)))
 
 
-def _with_hold(actions: np.ndarray, config: PlannerConfig, distribution: ActionDistribution) -> np.ndarray:
+def _with_hold(
+    actions: np.ndarray, config: PlannerConfig, distribution: ActionDistribution, last: np.ndarray | None
+) -> np.ndarray:
     """The sampled sequences, the last one replaced by holding still when `config.hold`."""
     if config.hold:
-        actions[-1] = distribution.hold(actions.shape[1])
+        actions[-1] = distribution.hold(actions.shape[1], last)
     return actions
 
 
@@ -106,11 +108,16 @@ class RandomShooting:
         self.config, self.distribution = config.validate(), distribution
 
     def plan(
-        self, rollout: Rollout, goal: torch.Tensor, rng: np.random.Generator, max_length: int | None = None
+        self,
+        rollout: Rollout,
+        goal: torch.Tensor,
+        rng: np.random.Generator,
+        max_length: int | None = None,
+        last: np.ndarray | None = None,
     ) -> Plan:
         c = self.config
         actions = _with_hold(
-            self.distribution.sample(rng, (c.samples, _horizon(c, max_length))), c, self.distribution
+            self.distribution.sample(rng, (c.samples, _horizon(c, max_length))), c, self.distribution, last
         )
         frames = rollout(actions)
         b, t, cost = _best_prefix(l1_cost(frames, goal))
@@ -128,7 +135,12 @@ class CEM:
         self.config, self.distribution = config.validate(), distribution
 
     def plan(
-        self, rollout: Rollout, goal: torch.Tensor, rng: np.random.Generator, max_length: int | None = None
+        self,
+        rollout: Rollout,
+        goal: torch.Tensor,
+        rng: np.random.Generator,
+        max_length: int | None = None,
+        last: np.ndarray | None = None,
     ) -> Plan:
         c, d = self.config, self.distribution
         horizon = _horizon(c, max_length)
@@ -138,7 +150,8 @@ class CEM:
         floor = c.min_std * (d.high - d.low)
         best: Plan | None = None
         for _ in range(c.iterations):
-            actions = _with_hold(d.sample(rng, (c.samples, horizon), mean=mean, std=std, gripper_p=p), c, d)
+            actions = d.sample(rng, (c.samples, horizon), mean=mean, std=std, gripper_p=p)
+            actions = _with_hold(actions, c, d, last)
             frames = rollout(actions)
             costs = l1_cost(frames, goal)
             b, t, cost = _best_prefix(costs)
