@@ -101,29 +101,6 @@ def _with_hold(
     return actions
 
 
-class RandomShooting:
-    """Appendix B.2: sample N sequences, predict them in one call, execute the best (b*, T*) prefix."""
-
-    def __init__(self, config: PlannerConfig, distribution: ActionDistribution) -> None:
-        self.config, self.distribution = config.validate(), distribution
-
-    def plan(
-        self,
-        rollout: Rollout,
-        goal: torch.Tensor,
-        rng: np.random.Generator,
-        max_length: int | None = None,
-        last: np.ndarray | None = None,
-    ) -> Plan:
-        c = self.config
-        actions = _with_hold(
-            self.distribution.sample(rng, (c.samples, _horizon(c, max_length))), c, self.distribution, last
-        )
-        frames = rollout(actions)
-        b, t, cost = _best_prefix(l1_cost(frames, goal))
-        return Plan(actions[b, :t].copy(), frames[b].detach().cpu(), cost, 1, b, t)
-
-
 class CEM:
     """Cross-entropy method: refit a per-step Gaussian (and gripper probability) to the elites, repeat.
 
@@ -134,6 +111,9 @@ class CEM:
     def __init__(self, config: PlannerConfig, distribution: ActionDistribution) -> None:
         self.config, self.distribution = config.validate(), distribution
 
+    def rounds(self) -> int:
+        return self.config.iterations
+
     def plan(
         self,
         rollout: Rollout,
@@ -142,14 +122,16 @@ class CEM:
         max_length: int | None = None,
         last: np.ndarray | None = None,
     ) -> Plan:
+        """One re-plan: `rounds()` sampling rounds of one `rollout` call each; `last` is the action
+        executed last (what holding still keeps the gripper at)."""
         c, d = self.config, self.distribution
-        horizon = _horizon(c, max_length)
+        horizon, rounds = _horizon(c, max_length), self.rounds()
         mean = np.broadcast_to(d.mean, (horizon, d.dim)).copy()
         std = np.broadcast_to(d.std, (horizon, d.dim)).copy()
         p = np.full(horizon, d.gripper_p)
         floor = c.min_std * (d.high - d.low)
         best: Plan | None = None
-        for _ in range(c.iterations):
+        for round_ in range(rounds):
             actions = d.sample(rng, (c.samples, horizon), mean=mean, std=std, gripper_p=p)
             actions = _with_hold(actions, c, d, last)
             frames = rollout(actions)
@@ -157,6 +139,8 @@ class CEM:
             b, t, cost = _best_prefix(costs)
             if best is None or cost < best.cost:
                 best = Plan(actions[b, :t].copy(), frames[b].detach().cpu(), cost, 0, b, t)
+            if round_ == rounds - 1:
+                break
             order = torch.argsort(costs.min(dim=1).values).numpy()
             elites = actions[order[: c.elites]].astype(np.float64)
             mean = c.momentum * mean + (1 - c.momentum) * elites.mean(0)
@@ -165,10 +149,18 @@ class CEM:
                 closed = elites[..., d.gripper] == d.gripper_values[1]
                 p = c.momentum * p + (1 - c.momentum) * closed.mean(0)
         assert best is not None
-        best.rollout_calls = c.iterations
+        best.rollout_calls = rounds
         return best
 
 
-def make_planner(config: PlannerConfig, distribution: ActionDistribution) -> RandomShooting | CEM:
+class RandomShooting(CEM):
+    """Appendix B.2: sample N sequences from the action distribution, predict them in one call, execute
+    the best (b*, T*) prefix. One round of CEM, nothing refitted."""
+
+    def rounds(self) -> int:
+        return 1
+
+
+def make_planner(config: PlannerConfig, distribution: ActionDistribution) -> CEM:
     config.validate()
     return RandomShooting(config, distribution) if config.kind == "shooting" else CEM(config, distribution)
