@@ -1,4 +1,4 @@
-# The main job: what `make demo` runs on a fresh machine (11 minutes on 2 CPU cores, measured).
+# The main job: what `make demo` runs on a fresh machine (9 minutes on 2 CPU cores, measured).
 # Collect tabletop-push exploration data and goal tasks -> greedy stages K = 1..3 (each its own process,
 # stages 2 and 3 on the frozen encoders' feature cache) -> end-to-end fine-tuning -> video metrics of
 # every stage -> planning with the model, the simulator oracle and random actions -> runs/<id>/report.md.
