@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ghvae.config import ModelConfig
 from orchestrator.plan import CollectSpec, Plan, model_config
 
 
@@ -56,6 +57,29 @@ def collect_spec(spec: CollectSpec, out: str) -> dict[str, Any]:
     return {**spec.model_dump(), "out": out}
 
 
+def train_spec(
+    plan: Plan,
+    data: dict[str, Any],
+    mode: str,
+    model: ModelConfig,
+    stage: dict[str, Any],
+    init: str | None = None,
+    cache: str | None = None,
+) -> dict[str, Any]:
+    """A stage job's spec (greedy stage, end-to-end training or fine-tuning): `init` and `cache` name the
+    jobs whose model and feature cache it starts from."""
+    return {
+        "mode": mode,
+        "model": model.to_dict(),
+        "data": data,
+        "init": {"$output": init, "path": "model"} if init else None,
+        "feature_cache": {"$output": cache, "path": "features"} if cache else None,
+        "seed": plan.seed,
+        "device": plan.resources.device,
+        **stage,
+    }
+
+
 def expand(plan: Plan) -> list[Job]:
     jobs: list[Job] = []
     data = data_spec(plan)
@@ -68,16 +92,7 @@ def expand(plan: Plan) -> list[Job]:
     previous: str | None = None
     processes = plan.resources.processes_per_stage
     if plan.stages.mode == "end-to-end":
-        spec = {
-            "mode": "e2e",
-            "model": model.to_dict(),
-            "data": data,
-            "init": None,
-            "feature_cache": None,
-            "seed": plan.seed,
-            "device": plan.resources.device,
-            **plan.stages.for_module(plan.model.modules).model_dump(),
-        }
+        spec = train_spec(plan, data, "e2e", model, plan.stages.for_module(plan.model.modules).model_dump())
         jobs.append(
             Job("train-e2e", "train", spec, deps=["prepare"], module=plan.model.modules, processes=processes)
         )
@@ -102,31 +117,15 @@ def expand(plan: Plan) -> list[Job]:
                         module=k - 1,
                     )
                 )
-            spec = {
-                "mode": "greedy",
-                "model": model.truncated(k).to_dict(),
-                "data": data,
-                "init": {"$output": previous, "path": "model"} if previous else None,
-                "feature_cache": {"$output": cache, "path": "features"} if cache else None,
-                "seed": plan.seed,
-                "device": plan.resources.device,
-                **stage.model_dump(),
-            }
+            spec = train_spec(
+                plan, data, "greedy", model.truncated(k), stage.model_dump(), init=previous, cache=cache
+            )
             deps = ["prepare"] + ([previous] if previous else []) + ([cache] if cache else [])
             jobs.append(Job(f"train-{k}", "train", spec, deps=deps, module=k, processes=processes))
             previous = f"train-{k}"
     final = previous
     if plan.finetune is not None:
-        spec = {
-            "mode": "e2e",
-            "model": model.to_dict(),
-            "data": data,
-            "init": {"$output": final, "path": "model"},
-            "feature_cache": None,
-            "seed": plan.seed,
-            "device": plan.resources.device,
-            **plan.finetune.model_dump(),
-        }
+        spec = train_spec(plan, data, "e2e", model, plan.finetune.model_dump(), init=final)
         jobs.append(
             Job("finetune", "finetune", spec, deps=[final], module=plan.model.modules, processes=processes)
         )

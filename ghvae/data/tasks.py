@@ -107,22 +107,21 @@ def load_tasks(
     cols = read_columns(layout, [physics_key, POSES_KEY, MASK_KEY, "task_index"])
     task_names = read_tasks(layout)
     names = list(meta["object_names"])
+    task_index = np.asarray(cols["task_index"]).reshape(-1)
     wanted = set(episodes) if episodes is not None else None
     tasks, unmoved = [], 0
     for info in layout.episodes:
         if wanted is not None and info.index not in wanted:
             continue
         r = slice(info.start, info.stop)
-        if (
-            policy == "goal"
-            and task_names.get(int(np.asarray(cols["task_index"][info.start]).item())) != "goal"
-        ):
+        if policy == "goal" and task_names.get(int(task_index[info.start])) != "goal":
             continue
         poses, mask = cols[POSES_KEY][r], cols[MASK_KEY][r][0]
-        moved = moved_objects(poses, mask, names, min(threshold, min_distance))
-        if not moved_objects(poses, mask, names, min_distance):
+        displacements = object_displacements(poses, mask, names)
+        if max(displacements.values(), default=0.0) < min_distance:
             unmoved += 1
             continue
+        moved = [n for n, d in displacements.items() if d >= min(threshold, min_distance)]
         xyz = poses.reshape(info.length, len(names), 7)[:, :, :3].astype(np.float64)
         active = [n for i, n in enumerate(names) if mask[i] > 0.5]
         tasks.append(
