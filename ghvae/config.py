@@ -34,6 +34,8 @@ class ModelConfig:
     likelihood: str = "gaussian"  # "gaussian" (MSE, fixed variance) or "laplace" (L1)
     beta: float = 1e-4  # KL weight, as in SVG
     posterior_std: float = 0.1  # the posterior's fixed standard deviation (paper: for stability)
+    decoder_actions: bool = False  # a_t also enters every decoder: p(x_{t+1} | x_t, a_t, z) (appendix C)
+    pixel_skip: bool = False  # the bottom decoder composites with x_t through a mask (see model.Decoder)
     groups: int = 8  # GroupNorm groups (batch-size independent, so batch 1 behaves like batch 32)
     svg: dict[str, Any] = field(default_factory=dict)  # baseline knobs, see ghvae.svg.SVGConfig
 

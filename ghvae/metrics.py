@@ -21,6 +21,7 @@ import torch
 
 from ghvae.errors import GhvaeError
 
+PSNR_CAP_DB = 40.0  # per-frame PSNR cap: an RMS error of 2.55/255; a model reaches it on a near-exact frame
 I3D_FILE = "i3d_torchscript.pt"
 I3D_ENV = "GHVAE_I3D_TORCHSCRIPT"  # an explicit path to the I3D TorchScript file
 
@@ -44,13 +45,15 @@ def _as_hwc(frame: torch.Tensor | np.ndarray) -> np.ndarray:
 
 
 def psnr(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:
-    """PSNR in dB of one frame [3, H, W] in [0, 1]; identical frames give +inf, capped at 100 dB."""
-    from skimage.metrics import peak_signal_noise_ratio
+    """PSNR in dB of one frame [3, H, W] in [0, 1], capped at PSNR_CAP_DB.
 
+    Without a cap a copied frame identical to its target (the arm held still) scores +inf, or whatever
+    cap is chosen, while a model's float output never does: one such frame lifted copy-last-frame's mean
+    by 0.75 dB at a 100 dB cap. 40 dB is a level a model's near-exact frame also reaches.
+    """
     a, b = _as_hwc(prediction), _as_hwc(target)
-    if np.array_equal(a, b):
-        return 100.0
-    return float(min(peak_signal_noise_ratio(b, a, data_range=1.0), 100.0))
+    mse = float(np.mean((a - b) ** 2))
+    return PSNR_CAP_DB if mse <= 10 ** (-PSNR_CAP_DB / 10) else float(-10 * np.log10(mse))
 
 
 def ssim(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:

@@ -22,6 +22,8 @@ from ghvae.config import ModelConfig, ModuleSpec
 from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 
+MASK_BIAS = 3.0  # the pixel-skip mask starts at sigmoid(3) = 0.95: a new model first copies its input
+
 
 class Encoder(nn.Module):
     """h^{k-1}_t -> h^k_t: a stride-2 convolution, then residual blocks."""
@@ -40,22 +42,56 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """(h^k_t, top-down signal shaped like h^k) -> h^{k-1}_{t+1}, or the frame x_{t+1} when k = 1."""
+    """(h^k_t, top-down signal shaped like h^k[, a_t]) -> h^{k-1}_{t+1}, or the frame x_{t+1} when k = 1.
 
-    def __init__(self, out_channels: int, spec: ModuleSpec, groups: int, is_bottom: bool) -> None:
+    With `pixel_skip` the bottom decoder ends at full resolution: the upsampled features and x_t itself
+    go through two 3x3 convolutions at 64x64 to colours and a mask, composited with x_t:
+    x_{t+1} = m * x_t + (1 - m) * colours. Unchanged pixels are copied instead of being re-synthesised
+    through stride-2 features; the mask starts near 1 (a new model copies its input frame).
+    """
+
+    def __init__(self, out_channels: int, spec: ModuleSpec, config: ModelConfig, is_bottom: bool) -> None:
         super().__init__()
-        layers: list[nn.Module] = [
-            nn.Conv2d(2 * spec.channels, spec.channels, 3, padding=1),
-            *[ResBlock(spec.channels, groups) for _ in range(spec.blocks)],
-            norm(spec.channels, groups),
+        groups, width = config.groups, spec.channels
+        self.action_dim = config.action_dim if config.decoder_actions else 0
+        self.is_bottom, self.pixel_skip = is_bottom, is_bottom and config.pixel_skip
+        up = width // 2 if self.pixel_skip else out_channels
+        self.body = nn.Sequential(
+            nn.Conv2d(2 * width + self.action_dim, width, 3, padding=1),
+            *[ResBlock(width, groups) for _ in range(spec.blocks)],
+            norm(width, groups),
             nn.SiLU(),
-            nn.ConvTranspose2d(spec.channels, out_channels, 4, stride=2, padding=1),
-        ]
-        layers += [nn.Sigmoid()] if is_bottom else [norm(out_channels, groups), nn.SiLU()]
-        self.net = nn.Sequential(*layers)
+            nn.ConvTranspose2d(width, up, 4, stride=2, padding=1),
+        )
+        if self.pixel_skip:
+            self.full_resolution = nn.Sequential(
+                nn.SiLU(),
+                nn.Conv2d(up + out_channels, up, 3, padding=1),
+                nn.SiLU(),
+                nn.Conv2d(up, out_channels + 1, 3, padding=1),
+            )
+            with torch.no_grad():
+                self.full_resolution[-1].bias[-1].fill_(MASK_BIAS)
+        self.out = nn.Identity() if is_bottom else nn.Sequential(norm(out_channels, groups), nn.SiLU())
 
-    def forward(self, skip: torch.Tensor, top_down: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([skip, top_down], dim=1))
+    def forward(
+        self,
+        skip: torch.Tensor,
+        top_down: torch.Tensor,
+        action: torch.Tensor | None = None,
+        frame: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        inputs = [skip, top_down]
+        if self.action_dim:
+            inputs.append(tile_action(action, skip.shape[-2], skip.shape[-1]))
+        y = self.body(torch.cat(inputs, dim=1))
+        if not self.is_bottom:
+            return self.out(y)
+        if not self.pixel_skip:
+            return torch.sigmoid(y)
+        y = self.full_resolution(torch.cat([y, frame], dim=1))
+        colours, mask = torch.sigmoid(y[:, :-1]), torch.sigmoid(y[:, -1:])
+        return mask * frame + (1 - mask) * colours
 
 
 class LatentHead(nn.Module):
@@ -96,7 +132,7 @@ class GHVAEModule(nn.Module):
     def __init__(self, in_channels: int, spec: ModuleSpec, config: ModelConfig, is_bottom: bool) -> None:
         super().__init__()
         self.encoder: Encoder | None = Encoder(in_channels, spec, config.groups)
-        self.decoder = Decoder(in_channels, spec, config.groups, is_bottom)
+        self.decoder = Decoder(in_channels, spec, config, is_bottom)
         self.latent: LatentHead | None = LatentHead(
             spec, config.action_dim, config.prior == "learned", config.posterior_std
         )
@@ -198,12 +234,22 @@ class GHVAE(nn.Module):
         return hs
 
     def decode(
-        self, skips: list[torch.Tensor], z: torch.Tensor, top: int, options: StepOptions = StepOptions()
+        self,
+        skips: list[torch.Tensor],
+        z: torch.Tensor,
+        top: int,
+        frame: torch.Tensor,
+        action: torch.Tensor,
+        options: StepOptions = StepOptions(),
     ) -> torch.Tensor:
-        """z^top_{t+1} and the skips h^1_t..h^top_t -> the predicted frame x_{t+1}, through every decoder below."""
+        """z^top_{t+1}, the skips h^1_t..h^top_t, x_t and a_t -> the predicted frame x_{t+1}.
+
+        Every decoder below the top runs; a_t reaches them only with `decoder_actions`, x_t only the bottom
+        one with `pixel_skip`.
+        """
         signal = self._run(self.stack[top - 1].latent.project, top, options, z)
         for j in range(top, 0, -1):
-            signal = self._run(self.stack[j - 1].decoder, j, options, skips[j - 1], signal)
+            signal = self._run(self.stack[j - 1].decoder, j, options, skips[j - 1], signal, action, frame)
         return signal
 
     def _run(self, net: nn.Module, level: int, options: StepOptions, *inputs: torch.Tensor) -> torch.Tensor:
@@ -257,7 +303,8 @@ class GHVAE(nn.Module):
         posterior = head.posterior_of(hs[-1][:, context:].flatten(0, 1))
         z = posterior.sample()
         skips = [h[:, context - 1 : -1].flatten(0, 1) for h in hs]
-        prediction = self.decode(skips, z, top, options)
+        inputs = frames[:, context - 1 : -1].flatten(0, 1)
+        prediction = self.decode(skips, z, top, inputs, actions[:, context - 1 :].flatten(0, 1), options)
         target = frames[:, context:].flatten(0, 1)
 
         recon = reconstruction_nll(prediction, target, self.config.likelihood)
@@ -307,6 +354,7 @@ class GHVAE(nn.Module):
         for t in range(steps):
             hs = self.encode(frame, top)
             prior, state = head.prior_step(hs[-1], all_actions[:, num_context - 1 + t], state)
-            frame = self.decode(hs, prior.sample(generator), top)
+            action = all_actions[:, num_context - 1 + t]
+            frame = self.decode(hs, prior.sample(generator), top, frame, action)
             outputs.append(frame)
         return torch.stack(outputs, 1).unflatten(0, (batch, num_samples))

@@ -223,7 +223,8 @@ def open_video_dataset(
 
 
 def video_command(args: argparse.Namespace) -> int:
-    from ghvae.evaluation import checkpoint_context, evaluate_video, load_checkpoint
+    from ghvae.evaluation import checkpoint_context, load_checkpoint
+    from ghvae.video_eval import evaluate_video
 
     model, manifest, path = load_checkpoint(args.checkpoint)
     context = checkpoint_context(manifest, args.context)

@@ -81,6 +81,73 @@ def memory_section(run_dir: Path, out_dir: Path) -> list[str]:
     ]
 
 
+def stages_section(jobs: list[dict[str, Any]], videos: dict[str, Any], run_dir: Path) -> list[str]:
+    """Each stage's validation ELBO and rollout scores, with copy-last-frame on the same windows."""
+    from orchestrator.store import job_result
+
+    lines = [
+        "## Stages",
+        "",
+        "Validation ELBO terms of each stage's model (held-out windows, teacher forcing), and its rollout "
+        "from the context frames (best of N samples, per-frame PSNR capped at 40 dB) beside copying the "
+        "last context frame on the same windows. Action sensitivity: the mean absolute pixel change of the "
+        "rollout when the window's actions are swapped for another window's (same noise); `truth` is the "
+        "same change in the simulator's replay of both. Pictures: top row ground truth, below the samples.",
+        "",
+    ]
+    rows, pictures, copy = [], [], None
+    for job in jobs:
+        if job["kind"] not in ("train", "finetune") or not (result := job_result(job)):
+            continue
+        video = videos.get(job["id"], (None, {}))[1]
+        if copy is None and video.get("copy_last_psnr") is not None:
+            copy = video
+        gain = video.get("psnr") - video["copy_last_psnr"] if video.get("copy_last_psnr") else None
+        rows.append(
+            [
+                job["id"],
+                str(result.get("steps")),
+                _num(result.get("val_loss"), 4),
+                _num(result.get("val_psnr"), 2),
+                _num(video.get("psnr"), 2),
+                (f"{gain:+.2f}" if gain is not None else "–"),
+                _num(video.get("ssim"), 3),
+                _num(video.get("action_sensitivity"), 4),
+                _num(result.get("seconds"), 0),
+            ]
+        )
+        grid = Path(video["grid"]) if video.get("grid") else None
+        if grid is not None and grid.is_file():
+            pictures += [f"**{job['id']}**", "", f"![{job['id']} predictions]({_link(grid, run_dir)})", ""]
+    if copy is not None:
+        rows.insert(
+            0,
+            [
+                "copy last frame (no model)",
+                "–",
+                "–",
+                "–",
+                _num(copy["copy_last_psnr"], 2),
+                "±0.00",
+                _num(copy["copy_last_ssim"], 3),
+                f"0 (truth {_num(copy.get('action_sensitivity_truth'), 4)})",
+                "–",
+            ],
+        )
+    header = [
+        "stage",
+        "steps",
+        "val loss",
+        "val PSNR (teacher forced)",
+        "PSNR (rollout)",
+        "vs copy (dB)",
+        "SSIM",
+        "action sensitivity",
+        "seconds",
+    ]
+    return lines + _table(header, rows) + ["", *pictures]
+
+
 def build_report(run_id: str, runs_dir: Path) -> Path:
     from orchestrator.store import Store, job_result
 
@@ -120,45 +187,7 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
         if job["kind"] == "eval-video" and (result := job_result(job)):
             model_job = job["deps"][0]
             videos[model_job] = (job, result)
-    lines += [
-        "## Stages",
-        "",
-        "Validation ELBO terms of each stage's model (held-out windows, teacher forcing), and "
-        "its predictions from the context frames (top row: ground truth; below: samples).",
-        "",
-    ]
-    rows, pictures = [], []
-    for job in jobs:
-        if job["kind"] not in ("train", "finetune") or not (result := job_result(job)):
-            continue
-        video = videos.get(job["id"], (None, {}))[1]
-        rows.append(
-            [
-                job["id"],
-                str(result.get("steps")),
-                _num(result.get("val_loss"), 4),
-                _num(result.get("val_psnr"), 2),
-                _num(video.get("psnr"), 2),
-                _num(video.get("ssim"), 3),
-                _num(result.get("seconds"), 0),
-            ]
-        )
-        grid = Path(video["grid"]) if video.get("grid") else None
-        if grid is not None and grid.is_file():
-            pictures += [f"**{job['id']}**", "", f"![{job['id']} predictions]({_link(grid, run_dir)})", ""]
-    lines += _table(
-        [
-            "stage",
-            "steps",
-            "val loss",
-            "val PSNR (teacher forced)",
-            "PSNR (rollout, best of N)",
-            "SSIM",
-            "seconds",
-        ],
-        rows,
-    )
-    lines += ["", *pictures]
+    lines += stages_section(jobs, videos, run_dir)
 
     plans = [(j, r) for j in jobs if j["kind"] == "eval-plan" and (r := job_result(j))]
     if plans:

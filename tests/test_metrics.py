@@ -15,12 +15,18 @@ from ghvae.errors import GhvaeError
 
 
 def test_psnr_matches_its_definition_and_caps_identical_frames() -> None:
+    from skimage.metrics import peak_signal_noise_ratio
+
     rng = np.random.default_rng(0)
     truth = torch.from_numpy(rng.uniform(0.2, 0.8, (3, 16, 16)))
     noisy = truth + 0.05 * torch.from_numpy(rng.standard_normal((3, 16, 16)))
     mse = float(((noisy.clamp(0, 1) - truth) ** 2).mean())
     assert metrics.psnr(noisy, truth) == pytest.approx(10 * np.log10(1 / mse), rel=1e-6)
-    assert metrics.psnr(truth, truth) == 100.0
+    reference = peak_signal_noise_ratio(truth.numpy(), noisy.clamp(0, 1).numpy(), data_range=1.0)
+    assert metrics.psnr(noisy, truth) == pytest.approx(reference, rel=1e-9)
+    # identical frames and frames closer than the cap both score the cap, which a model can reach
+    assert metrics.psnr(truth, truth) == metrics.PSNR_CAP_DB == 40.0
+    assert metrics.psnr(truth + 0.005, truth) == 40.0 and metrics.psnr(truth + 0.011, truth) < 40.0
     assert metrics.psnr(truth + 0.2, truth) < metrics.psnr(noisy, truth)
 
 
@@ -111,8 +117,8 @@ def test_fvd_runs_through_a_torchscript_detector_found_by_its_environment_variab
 # -- end to end on a tiny model ---------------------------------------------------------------------
 def test_video_evaluation_scores_best_of_n_and_writes_grids(tiny_checkpoint: Path, tmp_path: Path) -> None:
     from ghvae.checkpoint import load_model
-    from ghvae.evaluation import evaluate_video
     from ghvae.synthetic import SyntheticShapes
+    from ghvae.video_eval import evaluate_video
 
     model, _ = load_model(tiny_checkpoint)
     data = SyntheticShapes(episodes=24, episode_length=10, resolution=32, context=2, horizon=4, split="val")
@@ -132,8 +138,70 @@ def test_video_evaluation_scores_best_of_n_and_writes_grids(tiny_checkpoint: Pat
     assert many["psnr"] > one["psnr"] - 0.5 and many["ssim"] >= one["ssim"] - 0.01
     assert (tmp_path / "g.png").stat().st_size > 0 and (tmp_path / "g.gif").stat().st_size > 0
     assert many["lpips"] is None and any("LPIPS" in m for m in many["messages"])
+    assert (
+        any("no simulator truth" in m for m in many["messages"]) and many["action_sensitivity_truth"] is None
+    )
     again = evaluate_video(model, data, context=2, samples=4, windows=6, seed=0, progress=False)
     assert again["psnr"] == many["psnr"] and again["ssim"] == many["ssim"]
+
+
+class _Windows:
+    """Hand-made windows: frames [L, 3, H, W] uint8 and actions [L-1, A]."""
+
+    def __init__(self, frames: list[np.ndarray], actions: list[np.ndarray]) -> None:
+        self.frames, self.actions = frames, actions
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {
+            "frames": torch.from_numpy(self.frames[i]),
+            "actions": torch.from_numpy(self.actions[i]),
+            "frame_index": torch.arange(self.frames[i].shape[0]),
+        }
+
+
+def test_copy_last_frame_baseline_matches_a_hand_computed_case(tiny_checkpoint: Path) -> None:
+    from ghvae.checkpoint import load_model
+    from ghvae.video_eval import evaluate_video
+
+    model, _ = load_model(tiny_checkpoint)
+    # one window of 4 grey frames (context 2): levels 100, 100, then 110 and 100 to predict
+    levels = [100, 100, 110, 100]
+    frames = np.stack([np.full((3, 32, 32), v, np.uint8) for v in levels])
+    data = _Windows([frames], [np.zeros((3, 4), np.float32)])
+    result = evaluate_video(
+        model, data, context=2, samples=2, windows=None, lpips=False, fvd=False, progress=False
+    )
+    step_one = 10 * np.log10(1 / (10 / 255) ** 2)  # 28.13 dB; step two is an identical frame: the cap
+    assert result["copy_last_psnr_per_step"] == pytest.approx([step_one, 40.0])
+    assert result["copy_last_psnr"] == pytest.approx((step_one + 40.0) / 2)
+    assert result["copy_last_ssim_per_step"][1] == pytest.approx(1.0) and result["copy_last_ssim"] < 1.0
+    assert result["windows"] == 1 and result["psnr_cap_db"] == 40.0
+
+
+def test_action_sensitivity_is_zero_for_identical_actions_and_positive_for_a_model_that_uses_them() -> None:
+    from ghvae.build import build_model
+    from ghvae.config import load_model_config
+    from ghvae.video_eval import evaluate_video
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (6, 3, 32, 32), dtype=np.uint8) for _ in range(4)]
+    same = [np.tile(np.float32([0.5, -0.5, 0.2, 1.0]), (5, 1)) for _ in range(4)]
+    varied = [rng.uniform(-1, 1, (5, 4)).astype(np.float32) for _ in range(4)]
+    torch.manual_seed(0)
+    model = build_model(load_model_config("tiny", {"decoder_actions": True}, num_modules=1)).eval()
+
+    def sensitivity(actions: list[np.ndarray]) -> float:
+        result = evaluate_video(
+            model, _Windows(frames, actions), context=2, samples=2, windows=None, lpips=False, fvd=False,
+            progress=False,
+        )  # fmt: skip
+        return result["action_sensitivity"]
+
+    assert sensitivity(same) == 0.0  # the same noise and the same actions give the same rollout
+    assert sensitivity(varied) > 1e-4
 
 
 def test_eval_video_command_writes_the_result_json(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
@@ -154,3 +222,33 @@ def test_eval_video_command_writes_the_result_json(tiny_checkpoint: Path, tmp_pa
     assert Path(stored["grid"]).parent == out.parent and Path(stored["gif"]).is_file()
     assert main(["eval", "video", str(tmp_path), "--dataset", "synthetic"]) == 2
     assert "neither a checkpoint" in capsys.readouterr().err
+
+
+def test_simulator_truth_replays_windows_and_the_stored_video_is_near_lossless(tmp_path: Path) -> None:
+    from ghvae.build import build_model
+    from ghvae.config import load_model_config
+    from ghvae.data.collect import collect_dataset
+    from ghvae.data.windows import WindowDataset
+    from ghvae.video_eval import Replayer, evaluate_video
+
+    root = tmp_path / "tabletop"
+    collect_dataset("tabletop-push", root, episodes=3, steps=7, seed=0, resolution=32, progress=False)
+    data = WindowDataset(root, split="all", resolution=32, context=2, horizon=4, progress=False)
+    replayer, why = Replayer.open(data)
+    assert replayer is not None, why
+    item = data[2]
+    # the replay of a window's own actions from its last context state gives back its recorded frames:
+    # exact in the simulator, and the stored video is within 1/255 of what was rendered
+    own = replayer.render(int(item["frame_index"][1]), item["actions"][1:].numpy())
+    stored = item["frames"][2:].float() / 255
+    assert (own - stored).abs().max() <= 1.5 / 255
+    replayer.close()
+
+    torch.manual_seed(0)
+    model = build_model(load_model_config("tiny", {"decoder_actions": True}, num_modules=1)).eval()
+    result = evaluate_video(
+        model, data, context=2, samples=1, windows=6, lpips=False, fvd=False, progress=False
+    )
+    assert result["action_sensitivity_truth"] > 0.001  # other actions move the arm elsewhere
+    assert result["action_sensitivity"] > 0 and result["counterfactual_psnr"] is not None
+    assert result["counterfactual_copy_last_psnr"] > 10

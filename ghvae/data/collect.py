@@ -31,7 +31,7 @@ import numpy as np
 from ghvae.data.episodes import MOVED_THRESHOLD, EpisodeRecord, EpisodeSpec, run_episode
 from ghvae.data.meta import FORMAT, read_meta
 from ghvae.data.policies import POLICIES
-from ghvae.data.writer import LeRobotWriter, stack_frames
+from ghvae.data.writer import NEAR_LOSSLESS_VIDEO, LeRobotWriter, stack_frames
 from ghvae.envs import SimEnv, make_env
 from ghvae.errors import DataError, GhvaeError
 from ghvae.progress import StepProgress
@@ -321,6 +321,7 @@ def collect_dataset(
             robot_type=probe.backend.robot_type,
             check_existing=check_existing,
             update_meta=update_meta,
+            video=NEAR_LOSSLESS_VIDEO,
         )
         specs = [EpisodeSpec(writer.first_episode + i, seed, policy, steps) for i in range(episodes)]
         sim_seconds, frames = 0.0, 0

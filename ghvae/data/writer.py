@@ -30,6 +30,12 @@ APPEND_JOURNAL = ".ghvae-append"
 WRITE_LOCK = ".ghvae-write.lock"
 _IGNORED = (APPEND_JOURNAL, ".ghvae-cache", WRITE_LOCK)
 
+# Simulated 64x64 frames in near-lossless video: H.264 at crf 0 in full-chroma yuv444p (every pixel
+# within 1 of 255 of the render, 2 KB a frame). LeRobot's default, AV1 at crf 30 in yuv420p, shares one
+# colour between 2x2 pixels and moved pixels by 3.4 levels of 255 on average and up to 122 at object
+# edges: at 64x64 the arm and the objects are a few pixels wide, and every model learned those errors.
+NEAR_LOSSLESS_VIDEO = {"vcodec": "h264", "pix_fmt": "yuv444p", "crf": 0, "preset": "medium"}
+
 
 class _WriteLock:
     """An exclusive, non-blocking lock on a dataset directory for the whole of one append, so a second
@@ -137,8 +143,12 @@ class LeRobotWriter:
         robot_type: str | None,
         check_existing: Callable[[dict[str, Any], dict[str, Any]], None],
         update_meta: Callable[[dict[str, Any] | None, int], dict[str, Any]],
+        video: dict[str, Any] | None = None,
     ) -> None:
+        """`video`: lerobot RGBEncoderConfig fields for a new dataset (None: lerobot's default); an append
+        keeps the encoding the dataset was written with."""
         self.out = Path(out)
+        self.video = video
         self.features, self.fps, self.robot_type = features, fps, robot_type
         self.check_existing, self.update_meta = check_existing, update_meta
         self._lock: _WriteLock | None = None
@@ -179,12 +189,15 @@ class LeRobotWriter:
             self.root = self.out.parent / f".{self.out.name}.partial-{os.getpid()}"
             shutil.rmtree(self.root, ignore_errors=True)
             try:
+                from lerobot.configs.video import RGBEncoderConfig
+
                 self.dataset = LeRobotDataset.create(
                     repo_id,
                     fps=self.fps,
                     features=self.features,
                     root=self.root,
                     robot_type=self.robot_type,
+                    rgb_encoder=RGBEncoderConfig(**self.video) if self.video else None,
                     **common,
                 )
             except BaseException:
