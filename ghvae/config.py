@@ -11,6 +11,8 @@ import yaml
 
 from ghvae.errors import GhvaeError, check_known_fields
 
+OUTPUTS = ("direct", "composite", "warp")
+
 
 @dataclass(frozen=True)
 class ModuleSpec:
@@ -35,7 +37,8 @@ class ModelConfig:
     beta: float = 1e-4  # KL weight, as in SVG
     posterior_std: float = 0.1  # the posterior's fixed standard deviation (paper: for stability)
     decoder_actions: bool = False  # a_t also enters every decoder: p(x_{t+1} | x_t, a_t, z) (appendix C)
-    pixel_skip: bool = False  # the bottom decoder composites with x_t through a mask (see model.Decoder)
+    prior_state: bool = False  # the top-down projection also reads the prior's recurrent state (see model)
+    output: str = "direct"  # the bottom decoder's frame: "direct", "composite" or "warp" (model.FrameHead)
     groups: int = 8  # GroupNorm groups (batch-size independent, so batch 1 behaves like batch 32)
     svg: dict[str, Any] = field(default_factory=dict)  # baseline knobs, see ghvae.svg.SVGConfig
 
@@ -61,6 +64,8 @@ class ModelConfig:
                     )
         if self.prior not in ("learned", "uniform"):
             raise GhvaeError(f"model.prior must be 'learned' or 'uniform', got {self.prior!r}")
+        if self.output not in OUTPUTS:
+            raise GhvaeError(f"model.output must be one of {', '.join(OUTPUTS)}, got {self.output!r}")
         if self.likelihood not in ("gaussian", "laplace"):
             raise GhvaeError(f"model.likelihood must be 'gaussian' or 'laplace', got {self.likelihood!r}")
         if self.action_dim < 0:

@@ -22,7 +22,7 @@ from ghvae.config import ModelConfig, ModuleSpec
 from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 
-MASK_BIAS = 3.0  # the pixel-skip mask starts at sigmoid(3) = 0.95: a new model first copies its input
+MASK_BIAS = 3.0  # a FrameHead's mask starts at sigmoid(3) = 0.95: a new model first copies its input
 
 
 class Encoder(nn.Module):
@@ -41,21 +41,71 @@ class Encoder(nn.Module):
         return self.net(h)
 
 
+class FrameHead(nn.Module):
+    """The bottom decoder's last layer: upsampled features (and x_t) -> the frame x_{t+1} at full resolution.
+
+    - `direct` (the paper): a sigmoid of the features; every pixel is re-synthesised from stride-2 maps.
+    - `composite`: two 3x3 convolutions at full resolution over the features and x_t give colours and a
+      mask, x_{t+1} = m * x_t + (1 - m) * colours: unchanged pixels are copied.
+    - `warp`: the same convolutions also give a flow f (pixels), and x_t is moved along it before
+      compositing, x_{t+1} = m * x_t(p + f) + (1 - m) * colours: a moved arm keeps its pixels.
+    The mask starts near 1 and the flow at 0, so a new model copies its input frame.
+    """
+
+    def __init__(self, mode: str, features: int, channels: int) -> None:
+        super().__init__()
+        self.mode = mode
+        if mode == "direct":
+            return
+        self.flow_channels = 2 if mode == "warp" else 0
+        self.net = nn.Sequential(
+            nn.SiLU(),
+            nn.Conv2d(features + channels, features, 3, padding=1),
+            nn.SiLU(),
+            nn.Conv2d(features, self.flow_channels + channels + 1, 3, padding=1),
+        )
+        with torch.no_grad():
+            last = self.net[-1]
+            last.weight[: self.flow_channels].zero_()
+            last.bias[: self.flow_channels].zero_()
+            last.bias[-1].fill_(MASK_BIAS)
+
+    def forward(self, y: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+        if self.mode == "direct":
+            return torch.sigmoid(y)
+        y = self.net(torch.cat([y, frame], dim=1))
+        flow, colours, mask = y.split([self.flow_channels, frame.shape[1], 1], dim=1)
+        source = warp(frame, flow) if self.flow_channels else frame
+        mask = torch.sigmoid(mask)
+        return mask * source + (1 - mask) * torch.sigmoid(colours)
+
+
+def warp(frame: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """frame [N, C, H, W] sampled at p + flow(p) (flow [N, 2, H, W] in pixels, x then y), bilinearly."""
+    n, _, h, w = frame.shape
+    ys, xs = torch.meshgrid(
+        torch.arange(h, device=frame.device, dtype=frame.dtype),
+        torch.arange(w, device=frame.device, dtype=frame.dtype),
+        indexing="ij",
+    )
+    x = (xs + flow[:, 0] + 0.5) * (2.0 / w) - 1.0  # pixel centres to [-1, 1] (align_corners=False)
+    y = (ys + flow[:, 1] + 0.5) * (2.0 / h) - 1.0
+    grid = torch.stack([x, y], dim=-1)
+    return nn.functional.grid_sample(frame, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
 class Decoder(nn.Module):
     """(h^k_t, top-down signal shaped like h^k[, a_t]) -> h^{k-1}_{t+1}, or the frame x_{t+1} when k = 1.
 
-    With `pixel_skip` the bottom decoder ends at full resolution: the upsampled features and x_t itself
-    go through two 3x3 convolutions at 64x64 to colours and a mask, composited with x_t:
-    x_{t+1} = m * x_t + (1 - m) * colours. Unchanged pixels are copied instead of being re-synthesised
-    through stride-2 features; the mask starts near 1 (a new model copies its input frame).
+    The bottom decoder ends in a `FrameHead` (config.output), which may also read x_t itself.
     """
 
     def __init__(self, out_channels: int, spec: ModuleSpec, config: ModelConfig, is_bottom: bool) -> None:
         super().__init__()
         groups, width = config.groups, spec.channels
         self.action_dim = config.action_dim if config.decoder_actions else 0
-        self.is_bottom, self.pixel_skip = is_bottom, is_bottom and config.pixel_skip
-        up = width // 2 if self.pixel_skip else out_channels
+        full_resolution = is_bottom and config.output != "direct"
+        up = width // 2 if full_resolution else out_channels
         self.body = nn.Sequential(
             nn.Conv2d(2 * width + self.action_dim, width, 3, padding=1),
             *[ResBlock(width, groups) for _ in range(spec.blocks)],
@@ -63,16 +113,12 @@ class Decoder(nn.Module):
             nn.SiLU(),
             nn.ConvTranspose2d(width, up, 4, stride=2, padding=1),
         )
-        if self.pixel_skip:
-            self.full_resolution = nn.Sequential(
-                nn.SiLU(),
-                nn.Conv2d(up + out_channels, up, 3, padding=1),
-                nn.SiLU(),
-                nn.Conv2d(up, out_channels + 1, 3, padding=1),
-            )
-            with torch.no_grad():
-                self.full_resolution[-1].bias[-1].fill_(MASK_BIAS)
-        self.out = nn.Identity() if is_bottom else nn.Sequential(norm(out_channels, groups), nn.SiLU())
+        self.out: nn.Module = (
+            FrameHead(config.output, up, out_channels)
+            if is_bottom
+            else nn.Sequential(norm(out_channels, groups), nn.SiLU())
+        )
+        self.is_bottom = is_bottom
 
     def forward(
         self,
@@ -85,28 +131,30 @@ class Decoder(nn.Module):
         if self.action_dim:
             inputs.append(tile_action(action, skip.shape[-2], skip.shape[-1]))
         y = self.body(torch.cat(inputs, dim=1))
-        if not self.is_bottom:
-            return self.out(y)
-        if not self.pixel_skip:
-            return torch.sigmoid(y)
-        y = self.full_resolution(torch.cat([y, frame], dim=1))
-        colours, mask = torch.sigmoid(y[:, :-1]), torch.sigmoid(y[:, -1:])
-        return mask * frame + (1 - mask) * colours
+        return self.out(y, frame) if self.is_bottom else self.out(y)
 
 
 class LatentHead(nn.Module):
     """Prior, posterior and top-down projection of z^k: used only while module k is the top."""
 
-    def __init__(self, spec: ModuleSpec, action_dim: int, learned_prior: bool, posterior_std: float) -> None:
+    def __init__(self, spec: ModuleSpec, config: ModelConfig) -> None:
         super().__init__()
         p, z = spec.prior_channels, spec.latent_channels
+        action_dim, learned_prior, posterior_std = (
+            config.action_dim,
+            config.prior == "learned",
+            config.posterior_std,
+        )
+        # with `prior_state`, the projection also reads the prior's recurrent state: the decoder then
+        # knows the history (the arm's velocity), not only x_t and a sampled z
+        self.uses_state = learned_prior and config.prior_state
         self.posterior_std = posterior_std
         self.posterior = nn.Sequential(
             nn.Conv2d(spec.channels, p, 3, padding=1), nn.SiLU(), nn.Conv2d(p, z, 3, padding=1)
         )
         self.prior_cell = ConvLSTMCell(spec.channels + action_dim, p) if learned_prior else None
         self.prior_out = nn.Conv2d(p, 2 * z, 3, padding=1) if learned_prior else None
-        self.project = nn.Conv2d(z, spec.channels, 3, padding=1)
+        self.project = nn.Conv2d(z + (p if self.uses_state else 0), spec.channels, 3, padding=1)
         self.latent_channels = z
 
     def posterior_of(self, h_next: torch.Tensor) -> Gaussian:
@@ -127,15 +175,17 @@ class LatentHead(nn.Module):
         mean, raw_std = self.prior_out(out).chunk(2, dim=1)
         return Gaussian(mean, nn.functional.softplus(raw_std) + 1e-4), state
 
+    def projection_input(self, z: torch.Tensor, state: tuple | None) -> torch.Tensor:
+        """What `project` maps to the top-down signal: z, and the prior's output after a_t with `prior_state`."""
+        return torch.cat([z, state[0]], dim=1) if self.uses_state else z
+
 
 class GHVAEModule(nn.Module):
     def __init__(self, in_channels: int, spec: ModuleSpec, config: ModelConfig, is_bottom: bool) -> None:
         super().__init__()
         self.encoder: Encoder | None = Encoder(in_channels, spec, config.groups)
         self.decoder = Decoder(in_channels, spec, config, is_bottom)
-        self.latent: LatentHead | None = LatentHead(
-            spec, config.action_dim, config.prior == "learned", config.posterior_std
-        )
+        self.latent: LatentHead | None = LatentHead(spec, config)
 
 
 @dataclass(frozen=True)
@@ -236,18 +286,19 @@ class GHVAE(nn.Module):
     def decode(
         self,
         skips: list[torch.Tensor],
-        z: torch.Tensor,
+        latent: torch.Tensor,
         top: int,
         frame: torch.Tensor,
         action: torch.Tensor,
         options: StepOptions = StepOptions(),
     ) -> torch.Tensor:
-        """z^top_{t+1}, the skips h^1_t..h^top_t, x_t and a_t -> the predicted frame x_{t+1}.
+        """The projection's input (LatentHead.projection_input of z^top_{t+1}), the skips h^1_t..h^top_t,
+        x_t and a_t -> the predicted frame x_{t+1}.
 
         Every decoder below the top runs; a_t reaches them only with `decoder_actions`, x_t only the bottom
         one with `pixel_skip`.
         """
-        signal = self._run(self.stack[top - 1].latent.project, top, options, z)
+        signal = self._run(self.stack[top - 1].latent.project, top, options, latent)
         for j in range(top, 0, -1):
             signal = self._run(self.stack[j - 1].decoder, j, options, skips[j - 1], signal, action, frame)
         return signal
@@ -275,43 +326,92 @@ class GHVAE(nn.Module):
         context: int,
         features: list[torch.Tensor] | None = None,
         options: StepOptions = StepOptions(),
+        rollout: bool = False,
     ) -> LossOutput:
-        """Per-step ELBO summed over the horizon, with teacher forcing over context + horizon.
+        """Per-step ELBO summed over the horizon.
 
         frames [B, L, 3, H, W] in [0, 1]; actions [B, L-1, A] raw (a_t moves x_t to x_{t+1});
         features: cached h^1..h^m (m < K) of every frame, [B, L, C_j, H_j, W_j], instead of running
         those frozen encoders. Steps t+1 = context..L-1 are scored; the prior runs from t = 0.
+        Teacher forcing (the paper) decodes every step from the true x_t; with `rollout` each step after
+        the first starts from the model's own prediction, as `predict` does, so it learns to continue
+        from its own frames (the posterior still encodes the true x_{t+1}).
         """
+        if rollout and features:
+            raise ValueError("a rollout loss re-encodes predicted frames, so it cannot use cached features")
         top = self.num_modules
         batch, length = frames.shape[:2]
-        flat = frames.flatten(0, 1)
         flat_features = [f.flatten(0, 1) for f in features] if features else None
-        hs = [h.unflatten(0, (batch, length)) for h in self.encode(flat, top, flat_features, options)]
+        hs = [
+            h.unflatten(0, (batch, length))
+            for h in self.encode(frames.flatten(0, 1), top, flat_features, options)
+        ]
         actions = self.actions(actions, batch, length - 1)
         head = self.stack[top - 1].latent
-
-        priors, state = [], None
-        for t in range(length - 1):
-            prior, state = head.prior_step(hs[-1][:, t], actions[:, t], state)
-            if t >= context - 1:
-                priors.append(prior)
-        horizon = len(priors)
-        prior = Gaussian(
-            torch.stack([p.mean for p in priors], 1).flatten(0, 1),
-            torch.stack([p.std for p in priors], 1).flatten(0, 1),
-        )
+        horizon = length - context
         posterior = head.posterior_of(hs[-1][:, context:].flatten(0, 1))
-        z = posterior.sample()
-        skips = [h[:, context - 1 : -1].flatten(0, 1) for h in hs]
-        inputs = frames[:, context - 1 : -1].flatten(0, 1)
-        prediction = self.decode(skips, z, top, inputs, actions[:, context - 1 :].flatten(0, 1), options)
+        z = posterior.sample().unflatten(0, (batch, horizon))
+        run = self._rollout_steps if rollout else self._teacher_forced_steps
+        prediction, priors = run(frames, hs, actions, z, context, options)
+        stacked = lambda xs: torch.stack(xs, 1).flatten(0, 1)  # noqa: E731  [B, T, ...] -> [B*T, ...]
+        prior = Gaussian(stacked([p.mean for p in priors]), stacked([p.std for p in priors]))
         target = frames[:, context:].flatten(0, 1)
-
         recon = reconstruction_nll(prediction, target, self.config.likelihood)
         kl = posterior.kl(prior)
         per_sample = (recon + self.config.beta * kl).view(batch, horizon).sum(1)
         mse = (prediction.detach() - target).square().mean()
         return LossOutput(per_sample.mean(), recon.mean().detach(), kl.mean().detach(), mse)
+
+    def _teacher_forced_steps(
+        self,
+        frames: torch.Tensor,
+        hs: list[torch.Tensor],
+        actions: torch.Tensor,
+        z: torch.Tensor,
+        context: int,
+        options: StepOptions,
+    ) -> tuple[torch.Tensor, list[Gaussian]]:
+        """Every step decoded from the true x_t, all steps as one batch: predictions [B*T, 3, H, W]."""
+        top, head = self.num_modules, self.stack[self.num_modules - 1].latent
+        priors, states, state = [], [], None
+        for t in range(frames.shape[1] - 1):
+            prior, state = head.prior_step(hs[-1][:, t], actions[:, t], state)
+            if t >= context - 1:
+                priors.append(prior)
+                states.append(state[0] if state is not None else None)
+        state = (torch.stack(states, 1).flatten(0, 1),) if head.uses_state else None
+        latent = head.projection_input(z.flatten(0, 1), state)
+        skips = [h[:, context - 1 : -1].flatten(0, 1) for h in hs]
+        inputs = frames[:, context - 1 : -1].flatten(0, 1)
+        step_actions = actions[:, context - 1 :].flatten(0, 1)
+        return self.decode(skips, latent, top, inputs, step_actions, options), priors
+
+    def _rollout_steps(
+        self,
+        frames: torch.Tensor,
+        hs: list[torch.Tensor],
+        actions: torch.Tensor,
+        z: torch.Tensor,
+        context: int,
+        options: StepOptions,
+    ) -> tuple[torch.Tensor, list[Gaussian]]:
+        """Each step after the first decoded from the previous prediction, re-encoded (gradients flow
+        through the whole rollout): predictions [B*T, 3, H, W]."""
+        top, head = self.num_modules, self.stack[self.num_modules - 1].latent
+        state = None
+        for t in range(context - 1):
+            _, state = head.prior_step(hs[-1][:, t], actions[:, t], state)
+        frame, skips = frames[:, context - 1], [h[:, context - 1] for h in hs]
+        predictions, priors = [], []
+        for i, t in enumerate(range(context - 1, frames.shape[1] - 1)):
+            if i > 0:
+                skips = self.encode(frame, top, options=options)
+            prior, state = head.prior_step(skips[-1], actions[:, t], state)
+            latent = head.projection_input(z[:, i], state)
+            frame = self.decode(skips, latent, top, frame, actions[:, t], options)
+            predictions.append(frame)
+            priors.append(prior)
+        return torch.stack(predictions, 1).flatten(0, 1), priors
 
     # -- prediction (metrics and planning) ----------------------------------------------------------
     @torch.no_grad()
@@ -355,6 +455,6 @@ class GHVAE(nn.Module):
             hs = self.encode(frame, top)
             prior, state = head.prior_step(hs[-1], all_actions[:, num_context - 1 + t], state)
             action = all_actions[:, num_context - 1 + t]
-            frame = self.decode(hs, prior.sample(generator), top, frame, action)
+            frame = self.decode(hs, head.projection_input(prior.sample(generator), state), top, frame, action)
             outputs.append(frame)
         return torch.stack(outputs, 1).unflatten(0, (batch, num_samples))

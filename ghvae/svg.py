@@ -112,9 +112,12 @@ class SVGPrime(nn.Module):
         context: int,
         features: list[torch.Tensor] | None = None,
         options: StepOptions = StepOptions(),
+        rollout: bool = False,
     ) -> LossOutput:
         if features:
             raise ValueError("the SVG' baseline has no frozen encoders to cache")
+        if rollout:
+            raise ValueError("the SVG' baseline trains teacher-forced, as Villegas et al. do")
         batch, length = frames.shape[:2]
         hs, skips = self.encoder(frames.flatten(0, 1))
         hs = hs.unflatten(0, (batch, length))

@@ -68,6 +68,7 @@ class StageConfig:
     val_batches: int = 4
     device: str = "auto"
     options: dict[str, Any] = field(default_factory=dict)  # StepOptions fields
+    rollout: bool = False  # train on the model's own rollouts (GHVAE.loss); not with a feature cache
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StageConfig:
@@ -134,6 +135,11 @@ def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Paramet
         raise GhvaeError(f"greedy stage {top} needs `init`: the checkpoint of stage {top - 1}")
     if config.mode == "e2e" and config.feature_cache:
         raise GhvaeError("an end-to-end stage trains every encoder, so it cannot read a feature cache")
+    if config.rollout and config.feature_cache:
+        raise GhvaeError(
+            "rollout: true re-encodes the model's own predictions, which a feature cache of true frames "
+            "cannot stand in for: turn off the feature cache for this stage or train it teacher-forced"
+        )
     torch.manual_seed(config.seed)
     model, params, trained = build_stage_model(
         model_config, config.mode, top - 1 if config.feature_cache else 0
@@ -165,6 +171,7 @@ def stage_step(
     grad_clip: float | None = 1.0,
     world: World = World(),
     autocast_dtype: torch.dtype | None = None,
+    rollout: bool = False,
 ) -> dict[str, float]:
     """Forward, ELBO, backward, gradient average across ranks, clip, optimizer step."""
     frames = batch["frames"].to(world.device).float() / 255.0
@@ -174,7 +181,7 @@ def stage_step(
     with torch.autocast(
         world.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None
     ):
-        out = model.loss(frames, actions, context, features, options)
+        out = model.loss(frames, actions, context, features, options, rollout=rollout)
     if not all_true(bool(torch.isfinite(out.loss)), world):
         raise NonFiniteLossError(f"loss is {out.loss.item()} (NaN or infinite)")
     out.loss.backward()
@@ -352,6 +359,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
                     grad_clip=config.grad_clip,
                     world=world,
                     autocast_dtype=autocast,
+                    rollout=config.rollout,
                 )
             except NonFiniteLossError as error:
                 last = latest_step_checkpoint(output)

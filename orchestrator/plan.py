@@ -91,6 +91,7 @@ class StageSpec(Strict):
     checkpoint_every: int = Field(50, ge=1)
     log_every: int = Field(10, ge=1)
     options: dict[str, Any] = Field(default_factory=dict)
+    rollout: bool = False  # train on the model's own rollouts (not in a greedy stage reading a feature cache)
 
 
 class StagesSpec(StageSpec):
@@ -219,6 +220,14 @@ def validate_plan_mapping(data: Any, source: str) -> Plan:
             f"{source}: stages.mode: the SVG' baseline ({plan.model.preset}) has no modules to train greedily; "
             "set stages.mode: end-to-end"
         )
+    if plan.stages.mode == "greedy" and plan.stages.feature_cache:
+        cached = [k for k in range(2, plan.model.modules + 1) if plan.stages.for_module(k).rollout]
+        if cached:
+            raise PlanError(
+                f"{source}: stages: module(s) {cached} would train on their own rollouts, which re-encode "
+                "predicted frames, so they cannot read the feature cache of true frames: set rollout for "
+                "module 1 only (per_module: {1: {rollout: true}}) or feature_cache: false"
+            )
     return plan
 
 

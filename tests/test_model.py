@@ -189,3 +189,44 @@ def test_every_preset_builds_and_scores_a_window() -> None:
         res = config.resolution
         frames = torch.rand(1, 4, 3, res, res)
         assert torch.isfinite(model.loss(frames, torch.zeros(1, 3, 4), context=2).loss), name
+
+
+def test_warp_moves_pixels_by_the_flow_and_zero_flow_is_the_identity() -> None:
+    from ghvae.model import warp
+
+    frame = torch.rand(2, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    flow = torch.zeros(2, 2, 8, 8)
+    assert torch.allclose(warp(frame, flow), frame, atol=1e-6)
+    flow[:, 0], flow[:, 1] = 1.0, -2.0  # sample one pixel to the right and two up
+    assert torch.allclose(warp(frame, flow)[..., 2:, :-1], frame[..., :-2, 1:], atol=1e-6)
+
+
+@pytest.mark.parametrize("output", ["composite", "warp"])
+def test_a_new_model_with_a_pixel_path_starts_by_copying_its_input(output: str) -> None:
+    frames, actions = make_batch(batch=1, length=4)
+
+    def distance_from_copying(out: str) -> float:
+        sample = tiny(1, output=out, decoder_actions=True).eval().predict(frames[:, :2], actions[:, 1:], 1)
+        return float((sample[:, 0] - frames[:, 1:2]).abs().mean())
+
+    # the mask starts at 0.95 on x_t: a few hundredths from copying; the paper's direct output is not
+    assert distance_from_copying(output) < 0.05 < 0.15 < distance_from_copying("direct")
+
+
+def test_rollout_loss_continues_from_its_own_predictions() -> None:
+    frames, actions = make_batch(length=5)
+    model = tiny(2, output="warp", decoder_actions=True, prior_state=True)
+    model.set_end_to_end()
+
+    def loss(length: int, rollout: bool) -> torch.Tensor:
+        torch.manual_seed(3)
+        return model.loss(frames[:, :length], actions[:, : length - 1], context=2, rollout=rollout).loss
+
+    # one predicted step starts from the true frame either way; later steps differ
+    assert torch.allclose(loss(3, True), loss(3, False))
+    assert not torch.allclose(loss(5, True), loss(5, False))
+    loss(5, True).backward()
+    for k, module in enumerate(model.stack, start=1):
+        assert sum(p.grad.abs().sum() for p in module.encoder.parameters()) > 0, f"encoder {k}"
+    with pytest.raises(ValueError, match="cached features"):
+        model.loss(frames, actions, 2, features=[torch.zeros(2, 5, 8, 16, 16)], rollout=True)

@@ -337,6 +337,7 @@ BAD_PLANS = [
     ({"sweep": {"grid": {"model.modules": [1, 7]}}}, "sweep member {'model.modules': 7}"),
     ({"model__preset": "svg-demo", "model__modules": 1}, "set stages.mode: end-to-end"),
     ({"model__preset": "svg-demo", "stages__mode": "end-to-end"}, "set modules: 1"),
+    ({"model__modules": 2, "stages__rollout": True}, "cannot read the feature cache of true frames"),
 ]
 
 
