@@ -9,6 +9,7 @@ failure (an exception, Ctrl-C, or a crash noticed on the next open) restores exa
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import json
 import logging
@@ -215,7 +216,9 @@ class LeRobotWriter:
                     dirs_exist_ok=True,
                 )
                 atomic_write_json(journal / "files.json", _listing(self.out))
-                self.dataset = LeRobotDataset.resume(repo_id, root=self.out, **common)
+                self.dataset = LeRobotDataset.resume(
+                    repo_id, root=self.out, rgb_encoder=recorded_encoder(self.out), **common
+                )
             except BaseException:
                 rollback_interrupted_append(self.out)
                 raise
@@ -267,6 +270,22 @@ class LeRobotWriter:
         if self._lock is not None:
             self._lock.release()  # the lock file stays: unlinking it would race with a waiting opener
             self._lock = None
+
+
+def recorded_encoder(root: Path) -> Any:
+    """The RGB encoder settings a dataset's videos were written with (from meta/info.json), so an append
+    encodes its new files the same way; lerobot's resume would otherwise use its default codec."""
+    from lerobot.configs.video import RGBEncoderConfig
+
+    fields = {f.name for f in dataclasses.fields(RGBEncoderConfig)}
+    info = json.loads((root / "meta" / "info.json").read_text())
+    for feature in info.get("features", {}).values():
+        video = feature.get("info") or {}
+        if feature.get("dtype") == "video" and not video.get("is_depth_map"):
+            recorded = {k.removeprefix("video."): v for k, v in video.items() if k.startswith("video.")}
+            recorded["vcodec"] = recorded.pop("codec", None)
+            return RGBEncoderConfig(**{k: v for k, v in recorded.items() if k in fields})
+    return None
 
 
 def stack_frames(columns: dict[str, np.ndarray]) -> list[dict[str, Any]]:
