@@ -3,7 +3,8 @@
     uv run python bench/ablation_tables.py [--runs-dir runs] [--name ablations]
 
 Reads the newest sweep of that plan name from the run store: every trained model's validation terms and
-rollout metrics (best of N samples, mean ± standard error over held-out windows), each stage's peak
+rollout metrics (best of N samples, mean ± standard error over held-out windows) beside copy-last-frame
+on the same windows, its action sensitivity, its total training steps, each stage's estimated peak
 memory, and the planning results (success ± standard error over trials). Prints Markdown.
 """
 
@@ -29,6 +30,8 @@ def _member(overrides: dict[str, Any]) -> str:
         return "GHVAE, uniform prior"
     if overrides.get("stages.mode") == "end-to-end":
         return "GHVAE, end to end"
+    if overrides.get("model.modules") == 1:
+        return "GHVAE, K = 1 only"
     return "GHVAE"
 
 
@@ -53,7 +56,14 @@ def newest_sweep(store: Store, name: str) -> list[dict[str, Any]]:
     return sorted(members, key=lambda r: r["id"])
 
 
-MEMBER_ORDER = ["GHVAE", "GHVAE, end to end", "GHVAE, uniform prior", "SVG'"]
+MEMBER_ORDER = ["GHVAE", "GHVAE, K = 1 only", "GHVAE, end to end", "GHVAE, uniform prior", "SVG'"]
+
+
+def _steps_before(job: dict[str, Any], jobs: dict[str, dict[str, Any]]) -> int:
+    """Training steps of this model and every stage it started from (the budget it had in total)."""
+    steps = int(_result(job).get("steps") or 0)
+    parents = [jobs[d] for d in job["deps"] if d in jobs and jobs[d]["kind"] in ("train", "finetune")]
+    return steps + sum(_steps_before(p, jobs) for p in parents)
 
 
 def tables(store: Store, name: str) -> str:
@@ -61,7 +71,7 @@ def tables(store: Store, name: str) -> str:
         newest_sweep(store, name),
         key=lambda r: MEMBER_ORDER.index(_member(json.loads(r["overrides"] or "{}"))),
     )
-    models, plans, seen = [], [], set()
+    models, plans, seen, copy = [], [], set(), None
     for run in sweep:
         member = _member(json.loads(run["overrides"] or "{}"))
         jobs = {j["id"]: j for j in store.jobs(run["id"])}
@@ -76,12 +86,15 @@ def tables(store: Store, name: str) -> str:
                 if (member, what) in seen or not video:
                     continue
                 seen.add((member, what))
+                copy = copy or video
                 steps = f"{train.get('steps')} × {trained['spec'].get('batch_size')}"
                 models.append(
-                    f"| {member} | {what} | {trained['module']} | {steps} | {train.get('val_mse', float('nan')):.5f} "
-                    f"| {video['psnr']:.2f} ± {video['psnr_stderr']:.2f} | {video['ssim']:.3f} ± {video['ssim_stderr']:.3f} "
-                    f"| {estimated.get(Path(trained['work_dir']).name, 0) / 1e6:.0f} "
-                    f"| {(trained['peak_memory'] or 0) / 2**30:.2f} |"
+                    f"| {member} | {what} | {trained['module']} | {steps} | {_steps_before(trained, jobs)} "
+                    f"| {train.get('val_mse', float('nan')):.5f} "
+                    f"| {video['psnr']:.2f} ± {video['psnr_stderr']:.2f} ({video['psnr'] - video['copy_last_psnr']:+.2f}) "
+                    f"| {video['ssim']:.3f} ± {video['ssim_stderr']:.3f} ({video['ssim'] - video['copy_last_ssim']:+.3f}) "
+                    f"| {video['action_sensitivity']:.4f} "
+                    f"| {estimated.get(Path(trained['work_dir']).name, 0) / 1e6:.0f} |"
                 )
             elif job["kind"] == "eval-plan" and (result := _result(job)):
                 label = job_id.rsplit("-", 1)[-1]
@@ -98,12 +111,20 @@ def tables(store: Store, name: str) -> str:
                     f"| {result['mean_final_distance'] * 100:.1f} (from {result['mean_initial_distance'] * 100:.1f}) "
                     f"| {result['replan_seconds']:.1f} |"
                 )
+    baseline = (
+        f"| copy last frame (no model) | – | – | – | – | – | {copy['copy_last_psnr']:.2f} ± "
+        f"{copy['copy_last_psnr_stderr']:.2f} | {copy['copy_last_ssim']:.3f} ± {copy['copy_last_ssim_stderr']:.3f} "
+        f"| 0 (truth {copy['action_sensitivity_truth'] or float('nan'):.4f}) | – |"
+        if copy
+        else ""
+    )
     out = [
         f"Runs {', '.join(f'`{r["id"]}`' for r in sweep)}.",
         "",
-        "| model | training | K | steps × batch | val MSE (teacher forced) | rollout PSNR (dB) | rollout SSIM "
-        "| step peak, estimated (MB) | process peak RSS (GiB) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| model | training | K | steps × batch | steps in all | val MSE (teacher forced) "
+        "| rollout PSNR, dB (vs copy) | rollout SSIM (vs copy) | action sensitivity | step peak, estimated (MB) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        baseline,
         *models,
         "",
         "| planner's model | success | trials | final distance (cm) | s per re-plan |",

@@ -13,18 +13,14 @@ class Gaussian:
     std: torch.Tensor
 
     def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        noise = torch.randn(
-            self.mean.shape, generator=generator, device=self.mean.device, dtype=self.mean.dtype
-        )
-        return self.mean + self.std * noise
+        """A sample in float32 (under bfloat16 autocast too: the noise stream does not depend on it)."""
+        noise = torch.randn(self.mean.shape, generator=generator, device=self.mean.device)
+        return self.mean.float() + self.std.float() * noise
 
     def kl(self, other: Gaussian) -> torch.Tensor:
-        """KL(self || other) summed over all but the first dimension."""
-        kl = (
-            torch.log(other.std / self.std)
-            + (self.std**2 + (self.mean - other.mean) ** 2) / (2 * other.std**2)
-            - 0.5
-        )
+        """KL(self || other) summed over all but the first dimension, in float32."""
+        mean, std, other_mean, other_std = (x.float() for x in (self.mean, self.std, other.mean, other.std))
+        kl = torch.log(other_std / std) + (std**2 + (mean - other_mean) ** 2) / (2 * other_std**2) - 0.5
         return kl.flatten(1).sum(1)
 
 

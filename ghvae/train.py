@@ -38,10 +38,12 @@ from ghvae.errors import GhvaeError, NonFiniteLossError, check_known_fields
 from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import peak_memory
 from ghvae.model import GHVAE, StepOptions
+from ghvae.precision import autocast_dtype
 from ghvae.progress import StepProgress
 from ghvae.sources import open_dataset
 
 MODES = ("greedy", "e2e")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 class StageCancelled(GhvaeError):
@@ -69,6 +71,7 @@ class StageConfig:
     device: str = "auto"
     options: dict[str, Any] = field(default_factory=dict)  # StepOptions fields
     rollout: bool = False  # train on the model's own rollouts (GHVAE.loss); not with a feature cache
+    lr_schedule: str = "constant"  # "constant", or "cosine": from lr down to lr / 10 over the steps
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StageConfig:
@@ -79,7 +82,19 @@ class StageConfig:
         config = cls(**data)
         if config.mode not in MODES:
             raise GhvaeError(f"stage config: mode must be one of {MODES}, got {config.mode!r}")
+        if config.lr_schedule not in LR_SCHEDULES:
+            raise GhvaeError(
+                f"stage config: lr_schedule must be one of {LR_SCHEDULES}, got {config.lr_schedule!r}"
+            )
         return config
+
+    def lr_at(self, step: int) -> float:
+        """The learning rate of step `step` (0-based): a function of the step alone, so a resumed stage
+        continues the schedule exactly."""
+        if self.lr_schedule == "constant" or self.steps <= 1:
+            return self.lr
+        progress = step / (self.steps - 1)
+        return self.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
 
     @classmethod
     def from_file(cls, path: Path) -> StageConfig:
@@ -332,7 +347,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         _truncate_metrics(output / "metrics.jsonl", start_step)
     broadcast_parameters(params, world)
     options = config.step_options()
-    autocast = torch.bfloat16 if world.device.type == "cuda" else None
+    autocast = autocast_dtype(world.device)
     info = {"mode": config.mode, "stage": model.num_modules, "seed": config.seed}
     stop = _StopFlag()
     progress = StepProgress(
@@ -342,6 +357,8 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
     started = time.time()
     try:
         for step in range(start_step, config.steps):
+            for group in optimizer.param_groups:
+                group["lr"] = config.lr_at(step)
             torch.manual_seed(
                 int(np.random.SeedSequence([config.seed, step, world.rank]).generate_state(1)[0])
             )
@@ -406,6 +423,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         **val,
         **peak_memory(world.device),
         "world_size": world.size,
+        "autocast": str(autocast).removeprefix("torch.") if autocast else None,
         "encoders_loaded": sorted({name.split("/")[0] for name in loaded if "/encoder." in name}),
         "feature_cache": config.feature_cache,
         "replicas_identical": replicas_identical(params, world),

@@ -1,12 +1,12 @@
-# The paper's ablations on our data (README, "Ablations"): one sweep, four members sharing the demo's
-# data, goal tasks and -- through job keys -- its greedy stages 1-3, so after `make demo` only module 4,
-# the baselines and the evaluations run.
-#   greedy:  greedy K = 1..4 (Ablation 1, every stage scored) + end-to-end fine-tuning (Ablation 2)
-#   e2e:     all four modules end to end from scratch, the greedy member's total budget (Ablation 2)
-#   uniform: greedy K = 1..4 with a N(0, I) prior instead of the learned one (Ablation 4)
-#   svg:     the SVG'-style baseline, end to end, at the greedy stages' peak training memory
-#            (svg-demo: 210 MB per step against 213 MB for the largest greedy stage, batch 4, estimated
-#            with profiling.step.profile_step; `ghvae memory` prints the GHVAE side)
+# The paper's ablations on our data (README, "Ablations"): one sweep sharing the demo's data, goal
+# tasks and -- through job keys -- its greedy stages 1 and 2, so after `make demo` only the rest runs.
+# Every member trains 1,200 steps of batch 4 before any fine-tuning:
+#   greedy:   greedy K = 1..4 (600 + 3 x 200 steps; Ablation 1, every stage scored), then 200 steps of
+#             end-to-end fine-tuning on the model's own rollouts (Ablation 2)
+#   e2e:      all four modules end to end from scratch for 1,200 steps, then the same fine-tuning
+#   uniform:  greedy K = 1..4 with a N(0, I) prior instead of the learned one (Ablation 4)
+#   one:      K = 1 for all 1,200 steps: "better with K" at matched total steps, not only more steps
+#   svg:      the SVG'-style baseline, end to end, 1,200 steps, at about the greedy stages' peak memory
 name: ablations
 seed: 0
 dataset:
@@ -19,23 +19,27 @@ model:
   preset: demo
   modules: 4
 stages:
-  steps: 150
+  steps: 200
   batch_size: 4
-  lr: 0.002
-  checkpoint_every: 50
+  lr: 0.001
+  checkpoint_every: 100
   log_every: 10
   feature_cache: true
   cache_dtype: float16
+  per_module: {1: {steps: 600}}
 finetune:
-  steps: 50
+  steps: 200
+  batch_size: 4
   lr: 0.0003
+  lr_schedule: cosine
+  rollout: true
 evaluations:
   - {kind: video, samples: 3, windows: 32, per_stage: true}
   - kind: plan
     env: tabletop-push
     tasks: runs/data/tabletop-push-goals
     collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
-    trials: 4
+    trials: 8
     max_steps: 20
     references: [oracle, random]
 resources:
@@ -46,6 +50,7 @@ resources:
 sweep:
   members:
     - {}
-    - {stages.mode: end-to-end, stages.steps: 650, finetune: null}
-    - {model.prior: uniform, finetune: null}
-    - {model.preset: svg-demo, model.modules: 1, stages.mode: end-to-end, stages.steps: 650, finetune: null}
+    - {stages.mode: end-to-end, stages.steps: 1200, stages.per_module: {}}
+    - {model.prior: uniform, finetune: null, evaluations: [{kind: video, samples: 3, windows: 32, per_stage: true}]}
+    - {model.modules: 1, stages.per_module: {1: {steps: 1200}}, finetune: null, evaluations: [{kind: video, samples: 3, windows: 32, per_stage: true}]}
+    - {model.preset: svg-demo, model.modules: 1, stages.mode: end-to-end, stages.steps: 1200, stages.per_module: {}, finetune: null}

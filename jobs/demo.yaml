@@ -1,7 +1,8 @@
-# The main job: what `make demo` runs on a fresh machine (9 minutes on 2 CPU cores, measured).
-# Collect tabletop-push exploration data and goal tasks -> greedy stages K = 1..3 (each its own process,
-# stages 2 and 3 on the frozen encoders' feature cache) -> end-to-end fine-tuning -> video metrics of
-# every stage -> planning with the model, the simulator oracle and random actions -> runs/<id>/report.md.
+# The main job: what `make demo` runs on a fresh machine (minutes on 2 CPU cores; the README has the
+# measured time). Collect tabletop-push exploration data and goal tasks -> greedy stages K = 1, 2 (each
+# its own process, stage 2 on the frozen encoder's feature cache, teacher-forced as in the paper)
+# -> end-to-end fine-tuning on the model's own rollouts -> video metrics of every stage beside
+# copy-last-frame -> planning with the model, the simulator oracle and random actions -> report.
 name: demo
 seed: 0
 dataset:
@@ -12,26 +13,30 @@ dataset:
   horizon: 10
 model:
   preset: demo
-  modules: 3
+  modules: 2
 stages:
-  steps: 150
+  steps: 200
   batch_size: 4
-  lr: 0.002
-  checkpoint_every: 50
+  lr: 0.001
+  checkpoint_every: 100
   log_every: 10
   feature_cache: true
   cache_dtype: float16
+  per_module: {1: {steps: 600}}
 finetune:
-  steps: 50
+  steps: 200
+  batch_size: 4
   lr: 0.0003
+  lr_schedule: cosine
+  rollout: true          # the model learns to continue from its own frames (not in the paper)
 evaluations:
-  - {kind: video, samples: 3, windows: 16, per_stage: true}
+  - {kind: video, samples: 3, windows: 32, per_stage: true}
   - kind: plan
     env: tabletop-push
     tasks: runs/data/tabletop-push-goals
     collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
-    trials: 2
-    max_steps: 20        # the paper runs 50; on 2 CPU cores a re-plan (140 x 10 predictions) takes ~10 s
+    trials: 8
+    max_steps: 20        # the paper runs 50; at 20 the references solve more (README, Evaluation)
     references: [oracle, random]
 resources:
   backend: local

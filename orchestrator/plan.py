@@ -92,6 +92,7 @@ class StageSpec(Strict):
     log_every: int = Field(10, ge=1)
     options: dict[str, Any] = Field(default_factory=dict)
     rollout: bool = False  # train on the model's own rollouts (not in a greedy stage reading a feature cache)
+    lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine: from lr to lr / 10 over the steps
 
 
 class StagesSpec(StageSpec):

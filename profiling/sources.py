@@ -96,6 +96,7 @@ class StageRecord:
     cached: bool
     options: StepOptions
     world_size: int
+    autocast: torch.dtype | None  # the stage's autocast dtype (None: fp32)
 
 
 def _stage_options(options: dict[str, Any]) -> StepOptions:
@@ -149,6 +150,7 @@ def find_stages(run_dir: Path) -> list[StageRecord]:
                 cached=bool(spec.get("feature_cache")),
                 options=_stage_options(spec.get("options") or {}),
                 world_size=int(result.get("world_size", 1)),
+                autocast=_recorded_autocast(result, stage_dir),
             )
         )
     if not records:
@@ -156,10 +158,24 @@ def find_stages(run_dir: Path) -> list[StageRecord]:
     return records
 
 
+def _recorded_autocast(result: dict[str, Any], stage_dir: Path) -> torch.dtype | None:
+    """The autocast dtype a stage trained under; results from before it was recorded ran bfloat16 on
+    CUDA only."""
+    if "autocast" not in result:
+        return torch.bfloat16 if result.get("peak_memory_source") == "cuda_allocator" else None
+    name = result["autocast"]
+    if name is None:
+        return None
+    dtype = getattr(torch, str(name), None)
+    if not isinstance(dtype, torch.dtype):
+        raise GhvaeError(f"{stage_dir}/result.json: autocast {name!r} is not a torch dtype")
+    return dtype
+
+
 def estimate_stage(record: StageRecord, defaults: Conditions = PAPER_CONDITIONS) -> StepProfile:
     """The estimate for a stage's own configuration, on the device it measured on.
 
-    A CUDA stage is estimated as `ghvae.train` runs it there: with bfloat16 autocast.
+    Under the autocast the stage recorded (bfloat16 on CUDA and on CPUs that have it natively).
     """
     cuda = record.measured_source == "cuda_allocator"
     conditions = replace(
@@ -168,7 +184,7 @@ def estimate_stage(record: StageRecord, defaults: Conditions = PAPER_CONDITIONS)
         context=record.context or defaults.context,
         horizon=record.horizon or defaults.horizon,
         device="cuda" if cuda else "cpu",
-        autocast=torch.bfloat16 if cuda else None,
+        autocast=record.autocast,
     )
     variant = Variant(
         name=f"{record.mode}-stage-{record.stage}",

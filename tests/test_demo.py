@@ -22,7 +22,7 @@ def shrunk_demo(tmp: Path) -> Path:
     plan["dataset"].update(root=str(tmp / "data" / "explore"), resolution=32, horizon=4)
     plan["dataset"]["collect"].update(episodes=6, steps=8)
     plan["model"]["preset"] = "tiny"
-    plan["stages"].update(steps=3, checkpoint_every=3, log_every=1)
+    plan["stages"].update(steps=3, checkpoint_every=3, log_every=1, per_module={})
     plan["finetune"]["steps"] = 2
     video, planning = plan["evaluations"]
     video.update(samples=1, windows=2)
@@ -34,7 +34,7 @@ def shrunk_demo(tmp: Path) -> Path:
     return path
 
 
-@pytest.mark.timeout(900)  # 17 jobs, each its own process: about 2 minutes on 2 idle cores
+@pytest.mark.timeout(900)  # every job its own process: about 1.5 minutes on 2 idle cores
 def test_the_demo_plan_runs_to_its_report(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     done = subprocess.run(
@@ -56,11 +56,11 @@ def test_the_demo_plan_runs_to_its_report(tmp_path: Path) -> None:
     run_id = done.stdout.split()[0]
     jobs = {j["id"]: j for j in Store(runs).jobs(run_id)}
     assert all(j["state"] == "done" for j in jobs.values()), {k: j["state"] for k, j in jobs.items()}
-    assert {"collect", "train-1", "cache-1", "train-2", "cache-2", "train-3", "finetune", "tasks-2"} <= set(
-        jobs
-    )
+    modules = yaml.safe_load((REPO / "jobs" / "demo.yaml").read_text())["model"]["modules"]
+    greedy = {f"train-{k}" for k in range(1, modules + 1)} | {f"cache-{k}" for k in range(1, modules)}
+    assert greedy | {"collect", "finetune", "tasks-2"} <= set(jobs)
     assert {"eval-plan-2-checkpoint", "eval-plan-2-oracle", "eval-plan-2-random", "report"} <= set(jobs)
-    assert sum(j.startswith("eval-video-1-") for j in jobs) == 4  # every stage and the fine-tuned model
+    assert sum(j.startswith("eval-video-1-") for j in jobs) == modules + 1  # every stage and the fine-tuned
 
     report = (runs / run_id / "report.md").read_text()
     for section in ("## Jobs", "## Stages", "## Planning", "## Memory"):

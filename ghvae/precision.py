@@ -1,0 +1,42 @@
+"""Which precision a device computes in: bfloat16 autocast where the hardware has it natively, else fp32.
+
+CUDA GPUs, and CPUs with AVX512-BF16 or AMX (Intel Sapphire Rapids and later), run bfloat16
+convolutions in hardware: on the 2-core Xeon this project is measured on, a demo training step took
+0.35 s instead of 0.62 s and a 140 x 10 planning prediction 7 s instead of 15 s. Elsewhere bfloat16 is
+emulated and slower, so fp32 stays. `GHVAE_PRECISION=fp32` forces fp32 everywhere (exact comparisons).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import torch
+
+ENV = "GHVAE_PRECISION"
+
+
+def autocast_dtype(device: torch.device | str) -> torch.dtype | None:
+    """bfloat16 where `device` computes it natively, None (fp32) otherwise or when GHVAE_PRECISION=fp32."""
+    if os.environ.get(ENV, "auto") == "fp32":
+        return None
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.bfloat16
+    if device.type == "cpu" and _cpu_has_bf16():
+        return torch.bfloat16
+    return None
+
+
+def _cpu_has_bf16() -> bool:
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without these probes: assume emulation
+        return False
+
+
+def autocast(device: torch.device | str) -> contextlib.AbstractContextManager:
+    """The autocast context of `device`'s precision (a no-op in fp32)."""
+    dtype = autocast_dtype(device)
+    device = torch.device(device)
+    return torch.autocast(device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
