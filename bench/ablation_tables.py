@@ -30,6 +30,8 @@ def _member(overrides: dict[str, Any]) -> str:
         return "GHVAE, uniform prior"
     if overrides.get("stages.mode") == "end-to-end":
         return "GHVAE, end to end"
+    if overrides.get("model.overrides"):
+        return "GHVAE, K = 1, the paper's settings"
     if overrides.get("model.modules") == 1:
         return "GHVAE, K = 1 only"
     return "GHVAE"
@@ -56,7 +58,14 @@ def newest_sweep(store: Store, name: str) -> list[dict[str, Any]]:
     return sorted(members, key=lambda r: r["id"])
 
 
-MEMBER_ORDER = ["GHVAE", "GHVAE, K = 1 only", "GHVAE, end to end", "GHVAE, uniform prior", "SVG'"]
+MEMBER_ORDER = [
+    "GHVAE",
+    "GHVAE, K = 1 only",
+    "GHVAE, K = 1, the paper's settings",
+    "GHVAE, end to end",
+    "GHVAE, uniform prior",
+    "SVG'",
+]
 
 
 def _steps_before(job: dict[str, Any], jobs: dict[str, dict[str, Any]]) -> int:
@@ -126,11 +135,14 @@ def tables(store: Store, name: str) -> str:
         "|---|---|---|---|---|---|---|---|---|---|",
         baseline,
         *models,
-        "",
-        "| planner's model | success | trials | final distance (cm) | s per re-plan |",
-        "|---|---|---|---|---|",
-        *sorted(plans, key=lambda row: row.startswith("| reference")),
     ]
+    if plans:
+        out += [
+            "",
+            "| planner's model | success | trials | final distance (cm) | s per re-plan |",
+            "|---|---|---|---|---|",
+            *sorted(plans, key=lambda row: row.startswith("| reference")),
+        ]
     return "\n".join(out)
 
 

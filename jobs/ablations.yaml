@@ -7,6 +7,9 @@
 #   uniform:  greedy K = 1..4 with a N(0, I) prior instead of the learned one (Ablation 4)
 #   one:      K = 1 for all 1,200 steps: "better with K" at matched total steps, not only more steps
 #   svg:      the SVG'-style baseline, end to end, 1,200 steps, at about the greedy stages' peak memory
+#   paper:    K = 1 for 1,200 steps with the paper's settings (output: direct, actions in the prior only,
+#             beta 1e-4): what each of the demo preset's deviations is measured against
+# Video metrics only (every stage, beside copy-last-frame): planning is judged by jobs/tabletop.yaml.
 name: ablations
 seed: 0
 dataset:
@@ -35,13 +38,6 @@ finetune:
   rollout: true
 evaluations:
   - {kind: video, samples: 3, windows: 32, per_stage: true}
-  - kind: plan
-    env: tabletop-push
-    tasks: runs/data/tabletop-push-goals
-    collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
-    trials: 8
-    max_steps: 20
-    references: [oracle, random]
 resources:
   backend: local
   cpus_per_job: 1
@@ -51,6 +47,7 @@ sweep:
   members:
     - {}
     - {stages.mode: end-to-end, stages.steps: 1200, stages.per_module: {}}
-    - {model.prior: uniform, finetune: null, evaluations: [{kind: video, samples: 3, windows: 32, per_stage: true}]}
-    - {model.modules: 1, stages.per_module: {1: {steps: 1200}}, finetune: null, evaluations: [{kind: video, samples: 3, windows: 32, per_stage: true}]}
+    - {model.prior: uniform, finetune: null}
+    - {model.modules: 1, stages.per_module: {1: {steps: 1200}}, finetune: null}
     - {model.preset: svg-demo, model.modules: 1, stages.mode: end-to-end, stages.steps: 1200, stages.per_module: {}, finetune: null}
+    - {model.modules: 1, model.overrides: {output: direct, decoder_actions: false, beta: 1.0e-4}, stages.per_module: {1: {steps: 1200}}, finetune: null}

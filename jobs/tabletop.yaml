@@ -1,5 +1,6 @@
 # A model that plans (README, "A plan that plans"): about an hour on 2 CPU cores, end to end through
-# the orchestrator. 300 exploration episodes; greedy stages K = 1..3 trained longer than the demo's;
+# the orchestrator. 300 exploration episodes; greedy stages K = 1, 2 trained longer than the demo's (K = 2: a
+# re-plan costs less than at K = 3, and K = 3 scored within noise of K = 2 in the demo's tests);
 # end-to-end fine-tuning on the model's own rollouts; then visual-foresight planning on the README's 59
 # reference tasks (two draws of goal episodes: 20 of seed 1000, 40 of seed 2000), beside the simulator
 # oracle and random actions on the same tasks, with the paper's random shooting (140 x 10, 20 steps).
@@ -13,9 +14,9 @@ dataset:
   horizon: 10
 model:
   preset: demo
-  modules: 3
+  modules: 2
 stages:
-  steps: 400
+  steps: 600
   batch_size: 4
   lr: 0.001
   checkpoint_every: 200
@@ -24,7 +25,7 @@ stages:
   cache_dtype: float16
   per_module: {1: {steps: 1500}}
 finetune:
-  steps: 500
+  steps: 400
   batch_size: 4
   lr: 0.0003
   lr_schedule: cosine
