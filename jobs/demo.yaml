@@ -22,7 +22,7 @@ stages:
   log_every: 10
   feature_cache: true
   cache_dtype: float16
-  per_module: {1: {steps: 600}}
+  per_module: {1: {steps: 500}}
 finetune:
   steps: 200
   batch_size: 4
@@ -36,10 +36,11 @@ evaluations:
     tasks: runs/data/tabletop-push-goals
     collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
     trials: 8
+    sequences: 64        # the paper samples 140 a re-plan; 64 keeps the demo within 15 minutes
     max_steps: 20        # the paper runs 50; at 20 the references solve more (README, Evaluation)
     references: [oracle, random]
 resources:
   backend: local
-  cpus_per_job: 1
+  cpus_per_job: 2        # two threads a job: the stages and the model's planning are the critical path
   max_parallel: 2
   retries: 1
