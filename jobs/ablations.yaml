@@ -1,14 +1,14 @@
 # The paper's ablations on our data (README, "Ablations"): one sweep sharing the demo's data, goal
 # tasks and -- through job keys -- its greedy stages 1 and 2, so after `make demo` only the rest runs.
-# Every member trains 1,100 steps of batch 4 before any fine-tuning:
-#   greedy:   greedy K = 1..4 (500 + 3 x 200 steps; Ablation 1, every stage scored), then 200 steps of
+# Every member trains 900 steps of batch 4 before any fine-tuning:
+#   greedy:   greedy K = 1..3 (500 + 2 x 200 steps; Ablation 1, every stage scored), then 200 steps of
 #             end-to-end fine-tuning on the model's own rollouts (Ablation 2)
-#   e2e:      all four modules end to end from scratch for 1,100 steps, then the same fine-tuning
-#   uniform:  greedy K = 1..4 with a N(0, I) prior instead of the learned one (Ablation 4)
-#   one:      K = 1 for all 1,100 steps: "better with K" at matched total steps, not only more steps
-#   svg:      the SVG'-style baseline, end to end, 1,100 steps, at about the greedy stages' peak memory
-#   paper:    K = 1 for 1,100 steps with the paper's settings (output: direct, actions in the prior only,
-#             beta 1e-4): what each of the demo preset's deviations is measured against
+#   e2e:      all three modules end to end from scratch for 900 steps (against greedy K = 3)
+#   uniform:  greedy K = 1..3 with a N(0, I) prior instead of the learned one (Ablation 4)
+#   one:      K = 1 for all 900 steps: "better with K" at matched total steps, not only more steps
+#   svg:      the SVG'-style baseline, end to end, 900 steps (its step peak beside the greedy stages')
+#   paper:    K = 1 for 900 steps with the paper's settings (output: direct, actions in the prior only,
+#             beta 1e-4): what the demo preset's deviations are measured against
 # Video metrics only (every stage, beside copy-last-frame): planning is judged by jobs/tabletop.yaml.
 name: ablations
 seed: 0
@@ -20,7 +20,7 @@ dataset:
   horizon: 10
 model:
   preset: demo
-  modules: 4
+  modules: 3
 stages:
   steps: 200
   batch_size: 4
@@ -46,8 +46,8 @@ resources:
 sweep:
   members:
     - {}
-    - {stages.mode: end-to-end, stages.steps: 1100, stages.per_module: {}}
+    - {stages.mode: end-to-end, stages.steps: 900, stages.per_module: {}, finetune: null}
     - {model.prior: uniform, finetune: null}
-    - {model.modules: 1, stages.per_module: {1: {steps: 1100}}, finetune: null}
-    - {model.preset: svg-demo, model.modules: 1, stages.mode: end-to-end, stages.steps: 1100, stages.per_module: {}, finetune: null}
-    - {model.modules: 1, model.overrides: {output: direct, decoder_actions: false, beta: 1.0e-4}, stages.per_module: {1: {steps: 1100}}, finetune: null}
+    - {model.modules: 1, stages.per_module: {1: {steps: 900}}, finetune: null}
+    - {model.preset: svg-demo, model.modules: 1, stages.mode: end-to-end, stages.steps: 900, stages.per_module: {}, finetune: null}
+    - {model.modules: 1, model.overrides: {output: direct, decoder_actions: false, beta: 1.0e-4}, stages.per_module: {1: {steps: 900}}, finetune: null}
