@@ -102,6 +102,7 @@ class Row:
                 "frozen_optimizer_bytes": p.frozen_optimizer_bytes,
                 "source": p.source,
                 "same_as": self.shared.get(name),
+                **_measured_dict(p),
             }
             for name, p in self.profiles.items()
         }
@@ -112,6 +113,21 @@ class Row:
                 "saved_pct": PAPER_SAVED_PCT[self.modules],
             }
         return out
+
+
+def _measured_dict(p: StepProfile) -> dict[str, Any]:
+    """Mode measure: the independent measure beside the estimate (total and the step's growth)."""
+    if not p.measured:
+        return {}
+    m = p.measured
+    return {
+        "measured_gb": m["peak_bytes"] / GB,
+        "measured_source": m["source"],
+        "estimate_over_measured": p.ratio,
+        "estimate_growth_gb": (p.peak_bytes - p.start_bytes) / GB,
+        "measured_growth_gb": m["growth_bytes"] / GB,
+        "measured": m,
+    }
 
 
 # -- running the profiles ----------------------------------------------------------------------------
@@ -235,7 +251,8 @@ def build_rows(
     def done(key: tuple, profile: StepProfile) -> None:
         results[key] = profile
         if progress:
-            progress(f"K={key[0]} {profile.variant}: {profile.peak_bytes / GB:.2f} GB")
+            measured = f", measured {profile.measured['peak_bytes'] / GB:.2f} GB" if profile.measured else ""
+            progress(f"K={key[0]} {profile.variant}: {profile.peak_bytes / GB:.2f} GB{measured}")
 
     use_pool = jobs > 1 and mode == "estimate" and len(order) > 2
     if use_pool and "fork" in multiprocessing.get_all_start_methods():
@@ -315,6 +332,7 @@ def format_table(rows: list[Row], conditions: Conditions, title: str = "") -> st
     """The table a user reads: peaks per K for every variant, saved %, and the paper's figures."""
     names = [n for n in VARIANTS if any(n in r.profiles for r in rows)]
     unit, scale = _unit(rows)
+    digits = 2 if unit == "GB" else 0  # the paper's figures have 3 significant digits
     devices = sorted({p.device for r in rows for p in r.profiles.values()})
     precision = (
         f"autocast {str(conditions.autocast).removeprefix('torch.')}" if conditions.autocast else "fp32"
@@ -335,7 +353,8 @@ def format_table(rows: list[Row], conditions: Conditions, title: str = "") -> st
         best = f"{d['best_saved_pct']:>7.1f}" if "best_saved_pct" in d else f"{'-':>7}"
         paper = d.get("paper")
         paper_cells = (
-            f"{paper['e2e_gb']:>9.2f} {paper['greedy_gb']:>6.2f} {paper['saved_pct']:>6.1f}"
+            f"{paper['e2e_gb'] * GB / scale:>9.{digits}f} {paper['greedy_gb'] * GB / scale:>6.{digits}f} "
+            f"{paper['saved_pct']:>6.1f}"
             if paper
             else f"{'-':>9} {'-':>6} {'-':>6}"
         )
@@ -344,13 +363,41 @@ def format_table(rows: list[Row], conditions: Conditions, title: str = "") -> st
     lines += [f"{SHORT[n]:>8}: {LEGEND[n]}" for n in names]
     lines.append(
         "  saved%: (e2e - greedy) / greedy, the paper's measure; best%: the same for the cheapest greedy "
-        "variant; paper: appendix A.1 (GB)"
+        "variant; paper: appendix A.1, in the table's unit"
     )
     if any("emulated" in d for d in devices):
         lines.append(
             "  cuda (emulated on cpu): no GPU here, so the CUDA step's choices (foreach AdamW) run on fake CPU "
             "tensors; autocast then follows CPU autocast's op lists"
         )
+    return "\n".join(lines)
+
+
+def format_comparison(rows: list[Row]) -> str:
+    """Mode measure: each profiled step's estimate beside its independent measure, and their ratio."""
+    unit, scale = _unit(rows)
+    sources = sorted({p.measured["source"] for r in rows for p in r.profiles.values() if p.measured})
+    lines = [
+        f"estimate vs independent measure ({unit}); measure: {', '.join(sources)} of the step in a fresh "
+        "process (profiling/measure.py). peak: over the process after imports (parameters, gradients and "
+        "optimizer state included, as in the estimate); growth: over the process after setup and a "
+        "warm-up step (what the profiled step adds)",
+    ]
+    head = (
+        f"{'K':>2} {'variant':<13} {'estimate':>9} {'measured':>9} {'est/meas':>8} "
+        f"{'est grow':>9} {'meas grow':>9} {'est/meas':>8}"
+    )
+    lines += [head, "-" * len(head)]
+    for row in rows:
+        for name, p in row.profiles.items():
+            if name in row.shared or not p.measured:
+                continue
+            m, grow = p.measured, p.peak_bytes - p.start_bytes
+            grow_ratio = grow / m["growth_bytes"] if m["growth_bytes"] > 0 else float("nan")
+            lines.append(
+                f"{row.modules:>2} {name:<13} {_cell(p.peak_bytes, scale, 9)} {_cell(m['peak_bytes'], scale, 9)} "
+                f"{p.ratio:>8.3f} {_cell(grow, scale, 9)} {_cell(m['growth_bytes'], scale, 9)} {grow_ratio:>8.3f}"
+            )
     return "\n".join(lines)
 
 

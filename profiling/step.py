@@ -9,8 +9,10 @@ the first starts with Adam's `exp_avg`/`exp_avg_sq` and the previous step's grad
 creates them first (see `profile_step`).
 
 `estimate` runs it under `FakeTensorMode` (shapes, dtypes and devices without memory), so a 28 GB
-configuration is profiled without allocating it; `measure` runs the same on real tensors, counted by
-the same tracker on CPU and by `torch.cuda.max_memory_allocated` on CUDA.
+configuration is profiled without allocating it; `tracked` runs the same on real tensors, counted by the
+same tracker (a check of the fake tensors, not of the tracker); `measure` is the estimate beside an
+independent measure of the same step in a fresh process (`profiling.measure`: the kernel's peak RSS on
+CPU, the CUDA allocator's peak on CUDA), which sees what no tensor storage accounts for.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from profiling.tracker import (
     tag_all,
 )
 
-MODES = ("estimate", "measure")
+MODES = ("estimate", "tracked", "measure")
 
 
 @dataclass(frozen=True)
@@ -115,10 +117,10 @@ class StepProfile:
 
     variant: str
     modules: int
-    mode: str  # estimate | measure
+    mode: str  # estimate | tracked | measure
     device: str
-    peak_bytes: int  # what is reported: the tracker's peak, or on CUDA (measure) the allocator's
-    tracked_peak_bytes: int  # the storage tracker's peak (equal to peak_bytes except on CUDA)
+    peak_bytes: int  # the estimate: the tracker's peak (fake or real tensors)
+    start_bytes: int  # what the tracker counted live when the profiled step began (parameters, state)
     breakdown: dict[str, int]  # CATEGORIES -> bytes live at the tracker's peak
     peak_phase: str  # forward | backward | optimizer
     peak_op: str  # the aten op whose output made the peak
@@ -129,11 +131,19 @@ class StepProfile:
     frozen_grad_bytes: int  # gradients held by frozen parameters at the end of the step (must be 0)
     frozen_optimizer_bytes: int  # optimizer state of frozen parameters (must be 0)
     seconds: float
-    source: str  # storage_tracker | cuda_allocator
+    source: str  # storage_tracker
     extra: dict[str, Any] = field(default_factory=dict)
+    measured: dict[str, Any] | None = None  # mode measure: `profiling.measure.measure_step`'s result
+
+    @property
+    def ratio(self) -> float | None:
+        """Estimate over the independent measure (mode measure only)."""
+        if not self.measured or not self.measured["peak_bytes"]:
+            return None
+        return self.peak_bytes / self.measured["peak_bytes"]
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return dataclasses.asdict(self) | {"ratio": self.ratio}
 
 
 class _EstimateTracker(StorageTracker):
@@ -230,37 +240,35 @@ def profile_step(
     conditions.validate()
     if variant.mode == "greedy" and config.kind != "ghvae":
         raise GhvaeError(f"variant {variant.name} is greedy; a {config.kind!r} model trains end-to-end only")
-    if mode == "measure" and conditions.device == "cuda" and not torch.cuda.is_available():
-        raise GhvaeError("measuring on cuda needs a CUDA device; none is available (use --mode estimate)")
+    if mode != "estimate" and conditions.device == "cuda" and not torch.cuda.is_available():
+        raise GhvaeError(f"mode {mode} on cuda needs a CUDA device; none is available (use --mode estimate)")
     started = time.perf_counter()
-    result = _profile(config, variant, conditions, mode, real_warmup)
+    fake = mode != "tracked"
+    result = _profile(config, variant, conditions, fake, real_warmup)
     _release_memory(conditions.device)
     if result.extra["trainable_without_grad"] and not real_warmup:
-        result = _profile(config, variant, conditions, mode, True)
+        result = _profile(config, variant, conditions, fake, True)
         _release_memory(conditions.device)
+    if mode == "measure":
+        from profiling.measure import measure_in_fresh_process
+
+        result.measured = measure_in_fresh_process(config, variant, conditions)
+    result.mode = mode
     result.seconds = time.perf_counter() - started
     return result
 
 
 def _profile(
-    config: ModelConfig, variant: Variant, conditions: Conditions, mode: str, real_warmup: bool
+    config: ModelConfig, variant: Variant, conditions: Conditions, fake: bool, real_warmup: bool
 ) -> StepProfile:
-    fake = mode == "estimate"
     target = torch.device(conditions.device)
     # PyTorch's autograd engine initialises a CUDA context for (fake) CUDA tensors, so without a GPU a
     # CUDA step is emulated: fake CPU tensors with the CUDA choices ghvae.train's step makes (foreach
     # AdamW below; autocast then follows CPU autocast's op lists, which differ slightly from CUDA's).
     emulated = fake and target.type == "cuda" and not torch.cuda.is_available()
     device = torch.device("cpu") if emulated else target
-    cuda_measure = not fake and device.type == "cuda"
     tracker = (_EstimateTracker if fake else StorageTracker)(device_type=device.type)
     world = World(device=device)
-    baseline = 0
-    if cuda_measure:
-        gc.collect()
-        torch.cuda.synchronize(device)
-        torch.cuda.empty_cache()
-        baseline = torch.cuda.memory_allocated(device)
     if fake:  # built outside the fake mode, so the meta tensors stay plain (see `materialize`)
         with torch.device("meta"):
             model, meta_params, cached = build_stage(config, variant)
@@ -320,17 +328,11 @@ def _profile(
             optimizer.step()
         tag_state()
         hook = optimizer.register_step_pre_hook(lambda *_: setattr(tracker, "phase", "optimizer"))
-        if cuda_measure:
-            torch.cuda.synchronize(device)
-            torch.cuda.reset_peak_memory_stats(device)
         tracker.reset_peak()
+        start_bytes = tracker.current
         step()
         tag_state()
         hook.remove()
-        allocator_peak = 0
-        if cuda_measure:
-            torch.cuda.synchronize(device)
-            allocator_peak = torch.cuda.max_memory_allocated(device) - baseline
         breakdown = tracker.breakdown()
         frozen = [p for p in model.parameters() if id(p) not in trainable]
         frozen_state = [
@@ -339,10 +341,10 @@ def _profile(
         result = StepProfile(
             variant=variant.name,
             modules=config.num_modules,
-            mode=mode,
+            mode="estimate" if fake else "tracked",
             device="cuda (emulated on cpu)" if emulated else device.type,
-            peak_bytes=allocator_peak if cuda_measure else tracker.peak.bytes,
-            tracked_peak_bytes=tracker.peak.bytes,
+            peak_bytes=tracker.peak.bytes,
+            start_bytes=start_bytes,
             breakdown={name: breakdown[name] for name in CATEGORIES},
             peak_phase=tracker.peak.phase,
             peak_op=tracker.peak.op,
@@ -353,7 +355,7 @@ def _profile(
             frozen_grad_bytes=_nbytes(p.grad for p in frozen if p.grad is not None),
             frozen_optimizer_bytes=_nbytes(frozen_state),
             seconds=0.0,
-            source="cuda_allocator" if cuda_measure else "storage_tracker",
+            source="storage_tracker",
             extra={
                 "trainable_without_grad": sum(p.grad is None for p in params),
                 "trainable_tensors": len(params),
