@@ -36,7 +36,7 @@ from ghvae.distributed import (
 )
 from ghvae.errors import GhvaeError, NonFiniteLossError, check_known_fields
 from ghvae.fileio import atomic_write_json, atomic_write_text
-from ghvae.memory import peak_memory
+from ghvae.memory import StepPeak, peak_memory
 from ghvae.model import GHVAE, StepOptions
 from ghvae.precision import autocast_dtype
 from ghvae.progress import StepProgress
@@ -354,6 +354,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         config.steps, start_step, f"{config.mode} stage {model.num_modules}", enabled=world.is_main
     )
     metrics: dict[str, float] = {}
+    step_peak = StepPeak(world.device)  # the figure `ghvae memory RUN` compares with its estimate
     started = time.time()
     try:
         for step in range(start_step, config.steps):
@@ -366,18 +367,19 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
                 train_data, batch_indices(config.seed, step, len(train_data), config.batch_size, world), cache
             )
             try:
-                metrics = stage_step(
-                    model,
-                    optimizer,
-                    params,
-                    batch,
-                    context=context,
-                    options=options,
-                    grad_clip=config.grad_clip,
-                    world=world,
-                    autocast_dtype=autocast,
-                    rollout=config.rollout,
-                )
+                with step_peak.step():
+                    metrics = stage_step(
+                        model,
+                        optimizer,
+                        params,
+                        batch,
+                        context=context,
+                        options=options,
+                        grad_clip=config.grad_clip,
+                        world=world,
+                        autocast_dtype=autocast,
+                        rollout=config.rollout,
+                    )
             except NonFiniteLossError as error:
                 last = latest_step_checkpoint(output)
                 raise NonFiniteLossError(
@@ -422,6 +424,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         "train": metrics,
         **val,
         **peak_memory(world.device),
+        **step_peak.record(),
         "world_size": world.size,
         "autocast": str(autocast).removeprefix("torch.") if autocast else None,
         "encoders_loaded": sorted({name.split("/")[0] for name in loaded if "/encoder." in name}),

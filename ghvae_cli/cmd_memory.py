@@ -42,8 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--mode",
         choices=("estimate", "measure"),
         default="estimate",
-        help="estimate: the step under FakeTensorMode, nothing allocated (default); measure: real tensors "
-        "(CPU: the same storage tracker; CUDA: torch.cuda.max_memory_allocated)",
+        help="estimate: the step under FakeTensorMode, nothing allocated (default); measure: the estimate "
+        "beside an independent measure of the same step, run for real in a fresh process, one at a time "
+        "(CPU: peak anonymous RSS from /proc; CUDA: torch.cuda.max_memory_allocated, reserved beside it)",
     )
     p.add_argument(
         "--device",
@@ -134,12 +135,18 @@ def _conditions(args: argparse.Namespace, base: Any) -> Any:
 
 def _table_command(args: argparse.Namespace, started: float) -> int:
     from ghvae.config import load_model_config
-    from profiling.report import build_rows, default_jobs, format_breakdown, format_table, plot_rows
-    from profiling.sources import read_plan
+    from profiling.report import (
+        build_rows,
+        default_jobs,
+        format_breakdown,
+        format_comparison,
+        format_table,
+        plot_rows,
+    )
     from profiling.step import PAPER_CONDITIONS, VARIANTS
 
     if args.target is not None:
-        plan = read_plan(args.target)
+        plan = plan_target(args.target)
         full = plan.config
         if args.resolution is not None:
             full = replace(full, resolution=args.resolution)
@@ -165,18 +172,51 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
     if args.plot:
         plot_rows(rows, args.plot, title=f"GHVAE training memory, {title}")
     if args.json:
-        print(json.dumps([row.to_dict() for row in rows], indent=2))
+        what = {
+            "batch_size": conditions.batch_size,
+            "context": conditions.context,
+            "horizon": conditions.horizon,
+            "autocast": str(conditions.autocast).removeprefix("torch.") if conditions.autocast else None,
+        }
+        out = [{**row.to_dict(), **what, "config": configs[row.modules].to_dict()} for row in rows]
+        print(json.dumps(out, indent=2))
         return 0
     steps = len({id(p) for r in rows for p in r.profiles.values()})
     print(format_table(rows, conditions, title=f"ghvae memory: {title}, mode {args.mode}"))
     print()
     print(format_breakdown(rows))
     print()
+    if args.mode == "measure":
+        print(format_comparison(rows))
+        print()
     print(
         f"{steps} training steps profiled ({args.mode}) in {seconds:.1f} s; peak resident memory of this "
         f"command {_peak_rss_gb():.2f} GB" + (f"; plot: {args.plot}" if args.plot else "")
     )
     return 0
+
+
+def plan_target(path: Path) -> Any:
+    """What `ghvae memory PLAN` profiles: the model and conditions of the plan's last training stage, as
+    the orchestrator's jobs for the plan (`orchestrator.jobs.expand`) train it. A sweep's base plan
+    (without its members' overrides) is profiled; every member is validated first, as `ghvae submit` does.
+    """
+    from ghvae.config import ModelConfig
+    from orchestrator.jobs import expand
+    from orchestrator.plan import load_plan, validate_plan_mapping
+    from profiling.sources import PlanTarget
+    from profiling.step import Conditions
+
+    raw, _ = load_plan(path)
+    plan = validate_plan_mapping({k: v for k, v in raw.items() if k != "sweep"}, str(path))
+    stage = [job for job in expand(plan) if job.kind == "train"][-1].spec
+    model = ModelConfig.from_dict(stage["model"])
+    conditions = Conditions(
+        batch_size=stage["batch_size"],
+        context=stage["data"]["context"],
+        horizon=stage["data"]["horizon"],
+    )
+    return PlanTarget(plan.model.preset, model, conditions, sweep_ignored=bool(raw.get("sweep")))
 
 
 def _peak_rss_gb() -> float:

@@ -221,8 +221,9 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
     lines += [
         "## Memory",
         "",
-        "Each stage's measured peak beside the profiler's estimate for the same configuration "
-        "(`ghvae memory RUN`).",
+        "Each stage's training steps, measured over the stage process's own baseline after its first step, "
+        "beside the profiler's estimate for the same configuration (`ghvae memory RUN`); one unit per "
+        "table, the paper's figures converted to it.",
         "",
     ]
     lines += memory_section(run_dir, run_dir) + [""]

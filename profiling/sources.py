@@ -1,8 +1,7 @@
 """What to profile when it is not a preset: a plan's model and data, or a run's finished stages.
 
-Plans are read tolerantly (only `model:`, `dataset:` and `stages:` keys the profiler needs), with the
-meaning `orchestrator.plan.model_config` gives them, so a plan profiles as the orchestrator trains it
-without this package depending on the orchestrator. A run directory holds one directory per stage job
+A plan's target is made by the command line from the orchestrator's translation (`PlanTarget`). A run
+directory holds one directory per stage job
 with `result.json` (the measured peak), `stage.yaml` (the StageConfig) and `model/manifest.json`.
 """
 
@@ -16,7 +15,7 @@ from typing import Any
 import torch
 import yaml
 
-from ghvae.config import ModelConfig, load_model_config
+from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
 from ghvae.model import StepOptions
 from profiling.step import PAPER_CONDITIONS, Conditions, StepProfile, Variant, profile_step
@@ -26,7 +25,11 @@ GB = 1e9
 
 @dataclass(frozen=True)
 class PlanTarget:
-    """A plan's model (at its full K) and the conditions its greedy stages train under."""
+    """A plan's model (at its full K) and the conditions its last training stage trains under.
+
+    Made by `ghvae_cli.cmd_memory.plan_target` from the orchestrator's own jobs for the plan, so a
+    plan profiles as the orchestrator trains it; this package never reads plans itself.
+    """
 
     preset: str
     config: ModelConfig
@@ -42,43 +45,6 @@ def _mapping(value: Any, where: str) -> dict[str, Any]:
     return value
 
 
-def read_plan(path: Path) -> PlanTarget:
-    """The model and conditions of a plan file; keys the profiler does not need are ignored."""
-    path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise GhvaeError(f"{path}: not valid YAML: {error}") from None
-    if not isinstance(raw, dict):
-        raise GhvaeError(f"{path}: a plan must be a mapping at the top level")
-    model = _mapping(raw.get("model"), f"{path}: model")
-    dataset = _mapping(raw.get("dataset"), f"{path}: dataset")
-    stages = _mapping(raw.get("stages"), f"{path}: stages")
-    overrides = dict(_mapping(model.get("overrides"), f"{path}: model.overrides"))
-    if "resolution" in dataset:
-        overrides["resolution"] = dataset["resolution"]
-    if model.get("prior") is not None:
-        overrides["prior"] = model["prior"]
-    if model.get("action_conditioned") is False:
-        overrides["action_dim"] = 0
-    preset = model.get("preset", "demo")  # the orchestrator's defaults (orchestrator.plan.ModelSpec)
-    modules = model.get("modules", 3)
-    if not isinstance(modules, int) or isinstance(modules, bool):
-        raise GhvaeError(f"{path}: model.modules must be an integer K, got {modules!r}")
-    try:
-        config = load_model_config(str(preset), overrides, num_modules=modules)
-    except GhvaeError as error:
-        raise GhvaeError(f"{path}: model: {error}") from None
-    per_module = _mapping(stages.get("per_module"), f"{path}: stages.per_module")
-    top = {**stages, **_mapping(per_module.get(modules, per_module.get(str(modules))), "per_module")}
-    conditions = Conditions(
-        batch_size=int(top.get("batch_size", PAPER_CONDITIONS.batch_size)),
-        context=int(dataset.get("context", PAPER_CONDITIONS.context)),
-        horizon=int(dataset.get("horizon", PAPER_CONDITIONS.horizon)),
-    )
-    return PlanTarget(str(preset), config, conditions, sweep_ignored=bool(raw.get("sweep")))
-
-
 # -- a run's stages ------------------------------------------------------------------------------------
 @dataclass
 class StageRecord:
@@ -87,8 +53,10 @@ class StageRecord:
     directory: Path
     mode: str
     stage: int
-    measured_bytes: int
+    measured_bytes: int  # the process's peak (result.json peak_memory_bytes: RSS with the interpreter)
     measured_source: str
+    step_growth_bytes: int | None  # the steps' peak over the stage's baseline after setup (ghvae.memory)
+    step_source: str | None  # process_rss_anon | cuda_allocator; None: a result from before it was recorded
     config: ModelConfig
     batch_size: int | None
     context: int | None
@@ -143,6 +111,8 @@ def find_stages(run_dir: Path) -> list[StageRecord]:
                 stage=int(result["stage"]),
                 measured_bytes=int(result["peak_memory_bytes"]),
                 measured_source=str(result.get("peak_memory_source", "unknown")),
+                step_growth_bytes=result.get("step_peak_growth_bytes"),
+                step_source=result.get("step_peak_source"),
                 config=config,
                 batch_size=spec.get("batch_size"),
                 context=data.get("context"),
@@ -196,27 +166,41 @@ def estimate_stage(record: StageRecord, defaults: Conditions = PAPER_CONDITIONS)
     return profile_step(record.config, variant, conditions, "estimate")
 
 
+def _unit(values: list[int]) -> tuple[str, float]:
+    return ("GB", GB) if max(values, default=0) >= 1e9 else ("MB", 1e6)
+
+
 def format_stages(records: list[StageRecord], estimates: list[StepProfile]) -> str:
+    """Each stage's estimated step growth beside the growth it measured (like with like), one unit."""
+    unit, scale = _unit([e.peak_bytes for e in estimates] + [r.measured_bytes for r in records])
     lines = [
-        "estimated vs measured peak memory of each stage (GB = 1e9 bytes)",
-        f"{'stage':<28} {'mode':<6} {'K':>2} {'batch':>5} {'device':<5} {'estimate':>9} {'measured':>9} "
-        f"{'est/meas':>8}  measured by",
+        f"estimated vs measured memory of each stage's training steps ({unit} = 10^{len(str(int(scale))) - 1} "
+        "bytes). growth: the step's peak over what it starts with (parameters, gradients, optimizer "
+        "state); measured over the stage process's own baseline after its first step (ghvae.memory."
+        "StepPeak), estimated as the estimate's peak minus what it counts live at the step's start",
+        f"{'stage':<28} {'mode':<6} {'K':>2} {'batch':>5} {'device':<5} {'est peak':>9} {'est grow':>9} "
+        f"{'meas grow':>9} {'est/meas':>8} {'process':>8}  measured by",
     ]
     lines.append("-" * len(lines[-1]))
     for record, estimate in zip(records, estimates, strict=True):
-        ratio = estimate.peak_bytes / record.measured_bytes if record.measured_bytes else float("nan")
+        grow = estimate.peak_bytes - estimate.start_bytes
+        measured = record.step_growth_bytes
+        ratio = f"{grow / measured:>8.2f}" if measured else f"{'-':>8}"
         lines.append(
             f"{record.directory.name[:28]:<28} {record.mode:<6} {record.stage:>2} "
-            f"{record.batch_size or '-':>5} {estimate.device:<5} {estimate.peak_bytes / GB:>9.3f} "
-            f"{record.measured_bytes / GB:>9.3f} {ratio:>8.2f}  {record.measured_source}"
+            f"{record.batch_size or '-':>5} {estimate.device:<5} {estimate.peak_bytes / scale:>9.3f} "
+            f"{grow / scale:>9.3f} {(f'{measured / scale:.3f}' if measured else '-'):>9} {ratio} "
+            f"{record.measured_bytes / scale:>8.3f}  {record.step_source or 'not recorded'}"
             + (f" (rank 0 of {record.world_size})" if record.world_size > 1 else "")
         )
-    if any(r.measured_source == "process_rss" for r in records):
-        lines.append("")
+    lines.append("")
+    lines.append(
+        "process: the stage process's own peak (result.json peak_memory_bytes; on CPU its resident set with "
+        "the interpreter, libraries and data), for scale, not for comparison."
+    )
+    if any(r.step_source is None for r in records):
         lines.append(
-            "process_rss is the stage process's resident-set peak on CPU: it includes the interpreter, the "
-            "libraries and the data, which no tensor accounts for, so only CUDA allocator peaks compare "
-            "one to one with the estimate."
+            "not recorded: the stage ran before stages recorded their steps' peak (or ran one step only)."
         )
     if any(r.world_size > 1 for r in records):
         lines.append(
@@ -227,6 +211,7 @@ def format_stages(records: list[StageRecord], estimates: list[StepProfile]) -> s
 
 
 def stage_dict(record: StageRecord, estimate: StepProfile) -> dict[str, Any]:
+    grow = estimate.peak_bytes - estimate.start_bytes
     return {
         "directory": str(record.directory),
         "mode": record.mode,
@@ -234,8 +219,12 @@ def stage_dict(record: StageRecord, estimate: StepProfile) -> dict[str, Any]:
         "batch_size": record.batch_size,
         "device": estimate.device,
         "estimate_gb": estimate.peak_bytes / GB,
-        "measured_gb": record.measured_bytes / GB,
-        "measured_source": record.measured_source,
+        "estimate_growth_gb": grow / GB,
+        "measured_growth_gb": record.step_growth_bytes / GB if record.step_growth_bytes else None,
+        "estimate_over_measured": grow / record.step_growth_bytes if record.step_growth_bytes else None,
+        "measured_source": record.step_source,
+        "process_peak_gb": record.measured_bytes / GB,
+        "process_peak_source": record.measured_source,
         "params": estimate.params,
         "breakdown_gb": {k: v / GB for k, v in estimate.breakdown.items()},
         "peak_phase": estimate.peak_phase,

@@ -76,10 +76,10 @@ def test_tracker_peak_of_linear_layers_equals_the_hand_computation(fake: bool) -
 
 
 @pytest.mark.parametrize("variant", ["e2e", "greedy", "greedy_all"])
-def test_estimate_equals_measure_on_cpu(variant: str) -> None:
+def test_estimate_equals_the_tracked_real_step_on_cpu(variant: str) -> None:
     config = load_model_config("tiny", num_modules=3)
     estimate = profile_step(config, variant, TINY, "estimate")
-    measure = profile_step(config, variant, TINY, "measure")
+    measure = profile_step(config, variant, TINY, "tracked")
     assert measure.source == estimate.source == "storage_tracker"
     assert estimate.peak_bytes > 1e6
     assert abs(estimate.peak_bytes - measure.peak_bytes) <= 0.02 * measure.peak_bytes
@@ -209,7 +209,7 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
             model=load_model_config("tiny", num_modules=k).to_dict(),
             data=synthetic_data,
             init=init,
-            steps=1,
+            steps=3,
             batch_size=3,
             val_batches=1,
             device="cpu",
@@ -224,8 +224,11 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
     rows = json.loads(capsys.readouterr().out)
     assert [(r["mode"], r["modules"], r["batch_size"]) for r in rows] == [("greedy", 1, 3), ("greedy", 2, 3)]
     for row in rows:
-        assert row["measured_source"] == "process_rss" and row["measured_gb"] > 0
-        assert 0 < row["estimate_gb"] < row["measured_gb"]  # RSS holds the interpreter and libraries too
+        assert row["process_peak_source"] == "process_rss" and row["measured_source"] == "process_rss_anon"
+        assert 0 < row["estimate_gb"] < row["process_peak_gb"]  # RSS holds the interpreter and libraries too
+        # Like with like: the steps' growth over the stage's own baseline after its first step.
+        assert row["measured_growth_gb"] > 0 and row["estimate_growth_gb"] > 0
+        print(row["estimate_over_measured"])
     stage_two = load_model_config("tiny", num_modules=2)
     conditions = Conditions(
         batch_size=3, context=synthetic_data["context"], horizon=synthetic_data["horizon"]
@@ -233,3 +236,69 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
     assert rows[1]["estimate_gb"] == profile_step(stage_two, "greedy", conditions).peak_bytes / 1e9
     assert main(["memory", str(run)]) == 0
     assert "est/meas" in capsys.readouterr().out
+
+
+def test_peak_rss_sees_memory_no_tensor_storage_holds() -> None:
+    """The independent measure counts a numpy buffer made in the region; the storage tracker cannot."""
+    import numpy as np
+
+    from ghvae.memory import PeakRss
+
+    size = 200 * 2**20
+    with StorageTracker():  # first use imports what the mode needs: not part of what is measured
+        np.ones(2**18, dtype=np.uint8).sum() + torch.ones(2**18).sum()
+    tracker = StorageTracker()
+    with PeakRss() as region, tracker:
+        small = torch.ones(2**18)  # 1 MiB the tracker does see
+        buffer = np.ones(size, dtype=np.uint8)  # touched pages, outside torch's storages
+        del buffer, small
+    assert tracker.peak.bytes == 2**20
+    assert size <= region.growth_bytes < size + 32 * 2**20
+
+
+def test_measure_mode_sets_the_estimate_beside_a_fresh_process_measure(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    argv = ["memory", "--preset", "tiny", "--modules", "1", "--variants", "e2e", "--mode", "measure"]
+    assert main([*argv, "--device", "cpu", "--json"]) == 0
+    variant = json.loads(capsys.readouterr().out)[0]["variants"]["e2e"]
+    measured = variant["measured"]
+    assert variant["measured_source"] == measured["source"] == "process_rss_anon"
+    assert measured["setup_baseline_bytes"] > measured["import_baseline_bytes"] > 0
+    assert measured["growth_bytes"] > 0 and measured["peak_bytes"] > measured["growth_bytes"]
+    assert variant["estimate_over_measured"] == variant["peak_gb"] / variant["measured_gb"]
+    assert variant["estimate_over_measured"] != 1.0  # not the tracker's own figure
+    assert main([*argv, "--device", "cpu"]) == 0
+    assert "estimate vs independent measure" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("plan", sorted(Path("jobs").glob("*.yaml")), ids=lambda p: p.stem)
+def test_memory_plan_profiles_what_the_orchestrator_trains(plan: Path) -> None:
+    from ghvae.config import ModelConfig
+    from ghvae_cli.cmd_memory import plan_target
+    from orchestrator.jobs import expand
+    from orchestrator.plan import load_plan, validate_plan_mapping
+
+    raw, _ = load_plan(plan)
+    base = validate_plan_mapping({k: v for k, v in raw.items() if k != "sweep"}, str(plan))
+    trained = [job.spec for job in expand(base) if job.kind == "train"]
+    target = plan_target(plan)
+    assert target.config == ModelConfig.from_dict(trained[-1]["model"])
+    assert target.config.resolution == base.dataset.resolution
+    assert target.conditions.batch_size == trained[-1]["batch_size"]
+    assert (target.conditions.context, target.conditions.horizon) == (
+        base.dataset.context,
+        base.dataset.horizon,
+    )
+    assert target.sweep_ignored == bool(raw.get("sweep"))
+
+
+def test_memory_plan_uses_the_orchestrator_defaults(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A plan without dataset.resolution or batch_size trains at 64x64, batch 8: it profiles so too."""
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump({"dataset": {"synthetic": {}}, "model": {"preset": "tiny", "modules": 1}}))
+    assert main(["memory", str(plan), "--json", "--variants", "e2e", "--jobs", "1"]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert (row["config"]["resolution"], row["batch_size"]) == (64, 8)
