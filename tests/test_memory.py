@@ -266,7 +266,10 @@ def test_measure_mode_sets_the_estimate_beside_a_fresh_process_measure(
     assert variant["measured_source"] == measured["source"] == "process_rss_anon"
     assert measured["setup_baseline_bytes"] > measured["import_baseline_bytes"] > 0
     assert measured["growth_bytes"] > 0 and measured["peak_bytes"] > measured["growth_bytes"]
-    assert variant["estimate_over_measured"] == variant["peak_gb"] / variant["measured_gb"]
+    # the ratio comes from bytes, the GB figures are rounded for print
+    assert variant["estimate_over_measured"] == pytest.approx(
+        variant["peak_gb"] / variant["measured_gb"], rel=1e-3
+    )
     assert variant["estimate_over_measured"] != 1.0  # not the tracker's own figure
     assert main([*argv, "--device", "cpu"]) == 0
     assert "estimate vs independent measure" in capsys.readouterr().out
