@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
@@ -83,16 +84,36 @@ class ModelConfig:
         data = dict(data)
         check_known_fields(cls, data, "model config", also=["num_modules"])
         data.pop("num_modules", None)
+        check_field_types(cls, data, "model")
         modules = []
         for i, spec in enumerate(data.get("modules", ())):
             if not isinstance(spec, dict):
                 raise GhvaeError(f"model.modules[{i}] must be a mapping, got {type(spec).__name__}")
             check_known_fields(ModuleSpec, spec, f"model.modules[{i}]")
+            check_field_types(ModuleSpec, spec, f"model.modules[{i}]")
             modules.append(ModuleSpec(**spec))
         data["modules"] = tuple(modules)
         config = cls(**data)
         config.validate()
         return config
+
+
+def check_field_types(cls: type, data: dict[str, Any], where: str) -> None:
+    """Each scalar field holds a value of its declared type (an int where a float is declared is fine),
+    so `beta: high` is refused here rather than failing inside training."""
+    hints = typing.get_type_hints(cls)
+    for name, value in data.items():
+        declared = hints.get(name)
+        if declared is bool:
+            ok = isinstance(value, bool)
+        elif declared in (int, float):
+            ok = isinstance(value, int if declared is int else int | float) and not isinstance(value, bool)
+        elif declared is str:
+            ok = isinstance(value, str)
+        else:
+            continue
+        if not ok:
+            raise GhvaeError(f"{where}.{name} must be {declared.__name__}, got {value!r}")
 
 
 PRESETS = ("tiny", "demo", "paper", "svg-demo")
@@ -114,8 +135,14 @@ def load_model_config(
         if key == "modules" and isinstance(value, dict):
             # per-module overrides: {index: {field: value}}
             modules = [dict(m) for m in data["modules"]]
-            for index, fields in value.items():
-                modules[int(index)].update(fields)
+            for key_index, fields in value.items():
+                index = int(key_index) if str(key_index).isdigit() else -1
+                if not 0 <= index < len(modules) or not isinstance(fields, dict):
+                    raise GhvaeError(
+                        f"model.overrides.modules: {key_index!r} must be a module index 0..{len(modules) - 1} "
+                        f"of preset {preset!r} mapping to module fields, got {fields!r}"
+                    )
+                modules[index].update(fields)
             data["modules"] = modules
         else:
             data[key] = value

@@ -95,7 +95,7 @@ def _start(
 def submit_command(args: argparse.Namespace) -> int:
     from orchestrator.scheduler import create_runs
 
-    run_ids = create_runs(args.plan, args.runs_dir, args.backend)
+    run_ids = create_runs(args.plan, args.runs_dir, args.backend, args.address)
     for run_id in run_ids:
         print(run_id, flush=True)
     return _start(args, run_ids, args.backend, args.address)

@@ -8,12 +8,15 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
+
+from ghvae.errors import GhvaeError
 
 
 def job_argv(kind: str, job_file: Path, processes: int = 1) -> list[str]:
@@ -145,11 +148,14 @@ class RayBackend:
     def __init__(self, address: str | None) -> None:
         import ray
 
-        if address is None:
-            from ghvae.errors import GhvaeError
-
-            raise GhvaeError("the ray backend needs --address (e.g. 127.0.0.1:6379) of a running Ray cluster")
-        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+        check_backend("ray", address)
+        try:
+            ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+        except Exception as error:  # ray raises ConnectionError, RuntimeError, ValueError...
+            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            raise GhvaeError(
+                f"cannot connect to the Ray cluster at {address}: {first} (is RAY_AUTH_TOKEN the cluster's?)"
+            ) from None
         self._remote = ray.remote(_run_on_node)
 
     def launch(self, argv: list[str], log_path: Path, cpus: float, gpus: float) -> RayHandle:
@@ -160,6 +166,27 @@ class RayBackend:
         import ray
 
         ray.shutdown()
+
+
+def check_backend(name: str, address: str | None, timeout: float = 5.0) -> None:
+    """Refuse a Ray backend without an address, or with one where nothing listens (ray.init would hang)."""
+    if name != "ray":
+        return
+    if not address:
+        raise GhvaeError(
+            "the ray backend needs --address (e.g. 127.0.0.1:6379) of a running Ray cluster, "
+            "or resources.address in the plan"
+        )
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise GhvaeError(f"Ray address {address!r} is not HOST:PORT (e.g. 127.0.0.1:6379)")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as error:
+        raise GhvaeError(
+            f"nothing answers at Ray address {address} ({error.strerror or error}); start the cluster "
+            "(`ray start --head`) or fix --address"
+        ) from None
 
 
 def make_backend(name: str, address: str | None) -> Backend:

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import copy
 import itertools
+import re
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ghvae.config import load_model_config
 from ghvae.errors import GhvaeError
@@ -20,6 +21,30 @@ from ghvae.errors import GhvaeError
 
 class PlanError(GhvaeError):
     """A plan is malformed; the message names the file and the field path."""
+
+
+class UniqueKeyLoader(yaml.SafeLoader):
+    """`safe_load` that refuses a key given twice in one mapping (YAML keeps the last one silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                line = key_node.start_mark.line + 1
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} is given twice (line {line}); keep one", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml_unique(text: str) -> Any:
+    return yaml.load(text, Loader=UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+
+
+# A run name becomes a directory name under the runs directory: no separators, no "..", no hidden files.
+RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 class Strict(BaseModel):
@@ -151,6 +176,14 @@ class SweepSpec(Strict):
     grid: dict[str, list[Any]] = Field(default_factory=dict)
     members: list[dict[str, Any]] = Field(default_factory=list)
 
+    @field_validator("grid")
+    @classmethod
+    def _no_empty_axis(cls, grid: dict[str, list[Any]]) -> dict[str, list[Any]]:
+        empty = [key for key, values in grid.items() if not values]
+        if empty:
+            raise ValueError(f"{empty} has no values, so the sweep has no member: give each at least one")
+        return grid
+
 
 class Plan(Strict):
     name: str = "run"
@@ -164,29 +197,41 @@ class Plan(Strict):
     sweep: SweepSpec | None = None
     report: bool = True  # end with `ghvae report`: runs/<id>/report.md
 
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, name: str) -> str:
+        if not RUN_NAME.fullmatch(name) or ".." in name:
+            raise ValueError(
+                f"{name!r} cannot name a run directory: use letters, digits, '.', '_' and '-' (no '..'), "
+                "starting with a letter or digit, at most 64 characters"
+            )
+        return name
 
-def _format_errors(source: str, error: ValidationError) -> str:
-    lines = [f"{source}: the plan is not valid:"]
+
+def _format_errors(source: str, error: ValidationError, prefix: str = "") -> str:
+    """One line: the file, then each bad field's path and what is wrong with it."""
+    problems = []
     for item in error.errors():
-        path = ".".join(str(part) for part in item["loc"]) or "(top level)"
+        path = ".".join([*([prefix] if prefix else []), *(str(part) for part in item["loc"])])
+        path = path or "(top level)"
         message = item["msg"].removeprefix("Value error, ")
         if item["type"] == "extra_forbidden":
             message = "unknown key (check its spelling and nesting)"
-        lines.append(f"  {path}: {message}")
-    return "\n".join(lines)
+        problems.append(f"{path}: {message}")
+    return f"{source}: " + "; ".join(problems)
 
 
-def _set_dotted(data: dict[str, Any], path: str, value: Any) -> None:
+def _set_dotted(data: dict[str, Any], path: str, value: Any, source: str) -> None:
     keys = path.split(".")
     node = data
     for key in keys[:-1]:
         node = node.setdefault(key, {})
         if not isinstance(node, dict):
-            raise PlanError(f"sweep: {path} does not name a mapping field")
+            raise PlanError(f"{source}: sweep: {path} does not name a mapping field (check the dotted path)")
     node[keys[-1]] = value
 
 
-def sweep_members(raw: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+def sweep_members(raw: dict[str, Any], source: str = "plan") -> list[tuple[dict[str, Any], dict[str, Any]]]:
     """One (overrides, plan mapping) per member; a plan without a sweep is its own single member."""
     sweep = raw.get("sweep") or {}
     grid, members = sweep.get("grid") or {}, sweep.get("members") or []
@@ -200,7 +245,7 @@ def sweep_members(raw: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, A
     for overrides in overrides_list:
         data = copy.deepcopy({k: v for k, v in raw.items() if k != "sweep"})
         for path, value in overrides.items():
-            _set_dotted(data, path, value)
+            _set_dotted(data, path, value, source)
         out.append((overrides, data))
     return out
 
@@ -212,6 +257,7 @@ def validate_plan_mapping(data: Any, source: str) -> Plan:
         plan = Plan.model_validate(data)
     except ValidationError as error:
         raise PlanError(_format_errors(source, error)) from None
+    _check_per_module(plan, source)
     try:
         config = model_config(plan)
     except GhvaeError as error:
@@ -232,12 +278,65 @@ def validate_plan_mapping(data: Any, source: str) -> Plan:
     return plan
 
 
+def _check_per_module(plan: Plan, source: str) -> None:
+    """stages.per_module names modules 1..K and holds stage fields, each checked as a whole stage is."""
+    modules = plan.model.modules
+    for k in plan.stages.per_module:
+        if not 1 <= k <= modules:
+            raise PlanError(
+                f"{source}: stages.per_module.{k}: no module {k} (the model has modules 1..{modules})"
+            )
+        try:
+            plan.stages.for_module(k)
+        except ValidationError as error:
+            raise PlanError(_format_errors(source, error, f"stages.per_module.{k}")) from None
+    stages = [(f"stages.per_module.{k}", plan.stages.for_module(k)) for k in plan.stages.per_module]
+    stages += [("stages", plan.stages)] + ([("finetune", plan.finetune)] if plan.finetune else [])
+    for where, stage in stages:
+        _check_options(stage.options, f"{source}: {where}.options")
+    if plan.stages.mode == "end-to-end" and plan.stages.per_module:
+        raise PlanError(
+            f"{source}: stages.per_module: end-to-end training is one stage for all modules; "
+            "set its fields on stages directly"
+        )
+
+
+def _check_options(options: dict[str, Any], where: str) -> None:
+    """A stage's `options` are StepOptions fields (memory trade-offs of a training step)."""
+    if not options:
+        return
+    import dataclasses
+
+    from ghvae.model import StepOptions
+
+    known = {f.name for f in dataclasses.fields(StepOptions)}
+    for name, value in options.items():
+        if name not in known:
+            raise PlanError(f"{where}.{name}: unknown option; known: {', '.join(sorted(known))}")
+        if name == "frozen_dtype":
+            if value not in (None, "bfloat16", "float16", "float32"):
+                raise PlanError(
+                    f"{where}.frozen_dtype: must be bfloat16, float16, float32 or null, got {value!r}"
+                )
+        elif not isinstance(value, bool):
+            raise PlanError(f"{where}.{name}: must be true or false, got {value!r}")
+
+
 def check_against_dataset(plan: Plan, source: str) -> None:
-    """A dataset already on disk must hold episodes long enough for one window of context + horizon."""
+    """What the plan names on disk exists: the dataset (unless collected), its image key, episodes
+    long enough for one window of context + horizon, and the evaluations' environments and tasks."""
+    _check_evaluations(plan, source)
     d = plan.dataset
     location = d.root or d.repo_id
-    if location is None or (d.root is not None and not (Path(d.root) / "meta" / "info.json").is_file()):
-        return  # synthetic, or collected by the plan itself (collect.steps is checked above)
+    if location is None:
+        return  # synthetic
+    if d.root is not None and not (Path(d.root) / "meta" / "info.json").is_file():
+        if d.collect is not None:
+            return  # collected by the plan itself (collect.steps is checked above)
+        raise PlanError(
+            f"{source}: dataset.root: {d.root} holds no LeRobot dataset (no meta/info.json); "
+            "fix the path, or add dataset.collect to collect it there"
+        )
     from ghvae.data.lerobot_io import open_layout
 
     try:
@@ -246,6 +345,16 @@ def check_against_dataset(plan: Plan, source: str) -> None:
         if d.collect is not None:
             return
         raise PlanError(f"{source}: dataset: {error}") from None
+    if d.image_key is not None and d.image_key not in layout.image_keys():
+        raise PlanError(
+            f"{source}: dataset.image_key: {d.image_key!r} is not an image or video feature of {location}; "
+            f"its image features: {', '.join(layout.image_keys()) or 'none'}"
+        )
+    if d.action_key is not None and d.action_key not in layout.features:
+        raise PlanError(
+            f"{source}: dataset.action_key: {d.action_key!r} is not a feature of {location}; "
+            f"it has: {layout.describe_features()} (action_key: null trains without actions)"
+        )
     window = (d.context + d.horizon - 1) * d.stride + 1
     longest = max((e.length for e in layout.episodes), default=0)
     if longest < window:
@@ -255,23 +364,57 @@ def check_against_dataset(plan: Plan, source: str) -> None:
         )
 
 
+def _check_evaluations(plan: Plan, source: str) -> None:
+    from ghvae.envs import check_env_name
+
+    for i, evaluation in enumerate(plan.evaluations):
+        if evaluation.kind != "plan":
+            continue
+        try:
+            check_env_name(str(evaluation.env))
+        except GhvaeError as error:
+            raise PlanError(f"{source}: evaluations.{i}.env: {error}") from None
+        tasks = Path(str(evaluation.tasks)).expanduser()
+        if evaluation.collect_tasks is None and not (tasks / "meta" / "info.json").is_file():
+            from ghvae.data.lerobot_io import resolve_root
+
+            try:
+                resolve_root(str(evaluation.tasks))  # a dataset in the local Hub cache
+            except GhvaeError:
+                raise PlanError(
+                    f"{source}: evaluations.{i}.tasks: {evaluation.tasks} holds no LeRobot dataset of goal "
+                    "episodes; fix the path, or add collect_tasks to collect them there"
+                ) from None
+
+
+def _single_line(text: str) -> str:
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
 def load_plan(path: Path) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Plan]]]:
     """The raw mapping and its validated sweep members; every member is checked before anything runs."""
     path = Path(path)
     if not path.is_file():
         raise PlanError(f"{path}: no such plan file")
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = load_yaml_unique(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as error:
+        raise PlanError(
+            f"{path}: not a text file (byte {error.start} is not UTF-8); a plan is YAML text"
+        ) from None
     except yaml.YAMLError as error:
-        raise PlanError(f"{path}: not valid YAML: {error}") from None
+        raise PlanError(f"{path}: not valid YAML: {_single_line(str(error))}") from None
     if not isinstance(raw, dict):
         raise PlanError(f"{path}: a plan must be a mapping at the top level")
+    sweep = raw.get("sweep") or {}
+    if not isinstance(sweep, dict):
+        raise PlanError(f"{path}: sweep: must be a mapping with grid and/or members")
     try:
-        SweepSpec.model_validate(raw.get("sweep") or {})
+        SweepSpec.model_validate(sweep)
     except ValidationError as error:
-        raise PlanError(_format_errors(str(path), error).replace("  ", "  sweep.", 1)) from None
+        raise PlanError(_format_errors(str(path), error, "sweep")) from None
     members = []
-    for overrides, data in sweep_members(raw):
+    for overrides, data in sweep_members(raw, str(path)):
         label = f"{path} (sweep member {overrides})" if overrides else str(path)
         plan = validate_plan_mapping(data, label)
         check_against_dataset(plan, label)

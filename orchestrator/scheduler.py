@@ -19,7 +19,7 @@ import yaml
 
 from ghvae.errors import GhvaeError
 from ghvae.fileio import atomic_write_json
-from orchestrator.backends import Backend, Handle, job_argv, make_backend
+from orchestrator.backends import Backend, Handle, check_backend, job_argv, make_backend
 from orchestrator.jobs import Job, expand, final_job, resolve
 from orchestrator.plan import FinetuneSpec, Plan, load_plan, validate_plan_mapping
 from orchestrator.store import Store, _alive
@@ -51,9 +51,17 @@ def _job_rows(jobs: list[Job], runs_dir: Path, retries: int) -> list[dict[str, A
     return rows
 
 
-def create_runs(plan_path: Path, runs_dir: Path, backend: str | None = None) -> list[str]:
-    """Validate the whole plan (every sweep member), then record one run per member. Nothing runs yet."""
+def create_runs(
+    plan_path: Path, runs_dir: Path, backend: str | None = None, address: str | None = None
+) -> list[str]:
+    """Validate the whole plan (every sweep member) and its backend, then record one run per member.
+    Nothing runs yet, and nothing is written when anything is refused."""
     raw, members = load_plan(plan_path)
+    for _, plan in members:
+        try:
+            check_backend(backend or plan.resources.backend, address or plan.resources.address)
+        except GhvaeError as error:
+            raise GhvaeError(f"{plan_path}: resources: {error}") from None
     store = Store(runs_dir)
     run_ids = []
     for overrides, plan in members:
@@ -103,7 +111,7 @@ def run_plan(store: Store, run_id: str) -> Plan:
     overrides = json.loads(run["overrides"])
     from orchestrator.plan import sweep_members
 
-    data = next(d for o, d in sweep_members(raw) if o == overrides)
+    data = next(d for o, d in sweep_members(raw, run["plan_path"]) if o == overrides)
     return validate_plan_mapping(data, run["plan_path"])
 
 

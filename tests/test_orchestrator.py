@@ -46,7 +46,7 @@ TINY_PLAN = {
 }
 
 
-def write_plan(tmp: Path, name: str, **changes) -> Path:
+def write_plan(tmp: Path, name: str, /, **changes) -> Path:
     plan = json.loads(json.dumps(TINY_PLAN))
     for dotted, value in changes.items():
         node = plan
@@ -325,6 +325,24 @@ def test_end_to_end_mode_trains_every_module_from_scratch_in_one_job(tmp_path: P
     assert weights and all(torch.isfinite(w).all() for w in weights.values())
 
 
+def fake_lerobot(root: Path, features: dict, lengths: tuple[int, ...] = (12, 12)) -> Path:
+    """The metadata of a LeRobot v3 dataset (what a plan is checked against), without its frames."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    info = {"codebase_version": "v3.0", "fps": 10, "features": features}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    starts = [sum(lengths[:i]) for i in range(len(lengths))]
+    table = pa.table(
+        {"episode_index": list(range(len(lengths))), "length": list(lengths), "dataset_from_index": starts}
+    )
+    pq.write_table(table, root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    return root
+
+
+SYNTHETIC_OFF = {"dataset__synthetic": None}
+GOALS = {"env": "tabletop-push", "episodes": 2, "steps": 12, "policy": "goal"}
 BAD_PLANS = [
     ({"stages__lr": "fast"}, "stages.lr"),
     ({"stages__stepz": 3}, "stages.stepz: unknown key"),
@@ -338,6 +356,39 @@ BAD_PLANS = [
     ({"model__preset": "svg-demo", "model__modules": 1}, "set stages.mode: end-to-end"),
     ({"model__preset": "svg-demo", "stages__mode": "end-to-end"}, "set modules: 1"),
     ({"model__modules": 2, "stages__rollout": True}, "cannot read the feature cache of true frames"),
+    # a sweep with an empty axis has no member at all
+    (
+        {"sweep": {"grid": {"model.modules": []}}},
+        "sweep.grid: ['model.modules'] has no values",
+    ),
+    ({"sweep": {"members": [{"seed.x": 1}]}}, "sweep: seed.x does not name a mapping field"),
+    # nested maps are validated when the plan is loaded, not when their stage starts
+    ({"stages__per_module": {2: {"stepz": 3}}}, "stages.per_module.2.stepz: unknown key"),
+    ({"stages__per_module": {2: {"lr": -1}}}, "stages.per_module.2.lr: Input should be greater than 0"),
+    ({"stages__per_module": {5: {"steps": 3}}}, "stages.per_module.5: no module 5"),
+    ({"stages__options": {"checkpoint_frozen": True}}, "stages.options.checkpoint_frozen: unknown option"),
+    ({"model__overrides": {"betta": 1e-4}}, "unknown field(s) ['betta']"),
+    ({"model__overrides": {"beta": "high"}}, "model.beta must be float, got 'high'"),
+    ({"model__overrides": {"modules": {7: {"channels": 8}}}}, "7 must be a module index 0..3"),
+    ({"model__overrides": {"modules": {0: {"channels": "wide"}}}}, "model.modules[0].channels must be int"),
+    # what the plan names on disk must exist (or be collected by the plan)
+    ({**SYNTHETIC_OFF, "dataset__root": "/no/such/data"}, "dataset.root: /no/such/data holds no LeRobot"),
+    (
+        {"evaluations": [{"kind": "plan", "env": "no-such-env-v9", "tasks": "t", "collect_tasks": GOALS}]},
+        "evaluations.0.env: unknown environment 'no-such-env-v9'",
+    ),
+    (
+        {"evaluations": [{"kind": "plan", "env": "metaworld/nope-v3", "tasks": "t", "collect_tasks": GOALS}]},
+        "evaluations.0.env: unknown Meta-World task 'nope-v3'",
+    ),
+    (
+        {"evaluations": [{"kind": "plan", "env": "tabletop-push", "tasks": "/no/such/goals"}]},
+        "evaluations.0.tasks: /no/such/goals holds no LeRobot dataset of goal episodes",
+    ),
+    # a run name is a directory under the runs directory
+    ({"name": "../../../x"}, "name: '../../../x' cannot name a run directory"),
+    ({"name": "a/b"}, "cannot name a run directory"),
+    ({"name": ".hidden"}, "cannot name a run directory"),
 ]
 
 
@@ -347,15 +398,73 @@ def test_a_malformed_plan_is_refused_with_its_field_path(tmp_path: Path, changes
     with pytest.raises(PlanError) as error:
         load_plan(path)
     assert message in str(error.value) and str(path) in str(error.value)
+    assert "\n" not in str(error.value)
 
 
-def test_bad_yaml_and_a_missing_plan_exit_non_zero_with_the_reason(tmp_path: Path) -> None:
-    (tmp_path / "broken.yaml").write_text("dataset: [unclosed")
-    done = ghvae("submit", str(tmp_path / "broken.yaml"), "--runs-dir", str(tmp_path / "runs"), check=False)
-    assert done.returncode == 2 and "not valid YAML" in done.stderr
-    done = ghvae("submit", str(tmp_path / "nope.yaml"), "--runs-dir", str(tmp_path / "runs"), check=False)
-    assert done.returncode == 2 and "no such plan file" in done.stderr
-    assert not (tmp_path / "runs" / "work").exists()
+def refused(argv: list[str], capsys: pytest.CaptureFixture) -> str:
+    """Run the CLI in this process; it must exit 2 with a single line on stderr, which is returned."""
+    from ghvae_cli.main import main
+
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_every_refused_plan_is_one_line_exit_2_and_writes_no_state(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs = tmp_path / "runs"
+    plans = [write_plan(tmp_path, f"bad{i}", **changes) for i, (changes, _) in enumerate(BAD_PLANS)]
+    plans.append(write_plan(tmp_path, "ray", resources__backend="ray"))
+    for path, (_, message) in zip(plans, [*BAD_PLANS, (None, "needs --address")], strict=True):
+        err = refused(["submit", str(path), "--runs-dir", str(runs)], capsys)
+        assert message in err and str(path) in err
+    assert not runs.exists(), "a refused plan wrote state"
+    # --backend ray on the command line: refused before any run is recorded, also where nothing listens
+    tiny = write_plan(tmp_path, "tiny")
+    assert "needs --address" in refused(
+        ["submit", str(tiny), "--backend", "ray", "--runs-dir", str(runs)], capsys
+    )
+    err = refused(
+        ["submit", str(tiny), "--backend", "ray", "--address", "127.0.0.1:9", "--runs-dir", str(runs)], capsys
+    )
+    assert "nothing answers at Ray address 127.0.0.1:9" in err
+    assert not runs.exists()
+
+
+def test_a_plan_file_that_is_not_utf8_or_repeats_a_key_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs = tmp_path / "runs"
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(b"name: x\n\xff\xfe\x00\x01 junk")
+    assert "not a text file (byte 8 is not UTF-8)" in refused(
+        ["submit", str(binary), "--runs-dir", str(runs)], capsys
+    )
+    twice = tmp_path / "twice.yaml"
+    text = yaml.safe_dump(TINY_PLAN).replace("  steps: 12\n", "  steps: 2\n  steps: 1000000\n")
+    twice.write_text(text)
+    err = refused(["submit", str(twice), "--runs-dir", str(runs)], capsys)
+    assert "key 'steps' is given twice" in err and str(twice) in err
+    assert not runs.exists()
+
+
+def test_a_dataset_on_disk_is_checked_for_its_image_and_action_keys(tmp_path: Path) -> None:
+    image = {"dtype": "image", "shape": [32, 32, 3]}
+    root = fake_lerobot(
+        tmp_path / "data", {"observation.image": image, "action": {"dtype": "float32", "shape": [4]}}
+    )
+    common = {**SYNTHETIC_OFF, "dataset__root": str(root)}
+    with pytest.raises(
+        PlanError, match="dataset.image_key: 'observation.images.top' is not an image or video feature"
+    ):
+        load_plan(write_plan(tmp_path, "img", **common, dataset__image_key="observation.images.top"))
+    with pytest.raises(PlanError, match="dataset.action_key: 'act' is not a feature"):
+        load_plan(write_plan(tmp_path, "act", **common, dataset__action_key="act"))
+    _, [(_, plan)] = load_plan(write_plan(tmp_path, "ok", **common, dataset__image_key="observation.image"))
+    assert plan.dataset.image_key == "observation.image"
 
 
 def test_a_sweep_expands_into_one_run_per_member() -> None:
@@ -379,10 +488,13 @@ def test_a_sweep_expands_into_one_run_per_member() -> None:
 
 @pytest.mark.parametrize("plan", sorted((REPO / "jobs").glob("*.yaml")), ids=lambda p: p.name)
 def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
+    """Every field is checked here; what a plan names on disk (the RoboNet export) may be elsewhere."""
     from orchestrator.jobs import expand
+    from orchestrator.plan import load_yaml_unique, sweep_members, validate_plan_mapping
 
-    _, members = load_plan(plan)
-    for _, member in members:
+    raw = load_yaml_unique(plan.read_text())
+    for _, data in sweep_members(raw, str(plan)):
+        member = validate_plan_mapping(data, str(plan))
         jobs = expand(member)
         greedy = [f"train-{k}" for k in range(1, member.model.modules + 1)]
         expected = greedy if member.stages.mode == "greedy" else ["train-e2e"]
@@ -393,7 +505,13 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
     from orchestrator.jobs import expand
     from orchestrator.scheduler import command_argv
 
-    evaluation = {"kind": "plan", "env": "tabletop-push", "tasks": "t", "references": ["oracle"]}
+    evaluation = {
+        "kind": "plan",
+        "env": "tabletop-push",
+        "tasks": str(tmp_path / "goals"),
+        "collect_tasks": GOALS,
+        "references": ["oracle"],
+    }
     keys, argvs = {}, {}
     for hold in (False, True):
         _, [(_, plan)] = load_plan(

@@ -96,3 +96,30 @@ def _make_backend(name: str, kwargs: dict[str, Any]) -> Any:
     except BaseException:
         env.close()
         raise
+
+
+def check_env_name(name: str) -> None:
+    """Refuse a name `make_env` could not make, without making it (plans are checked before they run)."""
+    if name == "tabletop-push":
+        return
+    if name.startswith("metaworld/"):
+        from ghvae.envs.metaworld_backend import metaworld_tasks
+
+        task = name.split("/", 1)[1]
+        if task not in metaworld_tasks():
+            raise EnvError(f"unknown Meta-World task {task!r}; choose one of {metaworld_tasks()}")
+        return
+    import importlib
+
+    import gymnasium as gym
+
+    module = name.split(":", 1)[0] if ":" in name else None
+    try:
+        if module is not None:
+            importlib.import_module(module)
+        gym.spec(name.split(":", 1)[1] if module is not None else name)
+    except (gym.error.Error, ImportError) as error:
+        raise EnvError(
+            f"unknown environment {name!r} ({error}); use 'tabletop-push', 'metaworld/<task>' "
+            "(e.g. metaworld/push-v3), a registered gymnasium id, or 'module:EnvId'"
+        ) from None
