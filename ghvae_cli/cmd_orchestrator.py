@@ -8,6 +8,10 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from orchestrator.scheduler import Scheduler
 
 DEFAULT_RUNS = Path("runs")
 
@@ -70,11 +74,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS)
     p.add_argument("--backend", default=None)
     p.add_argument("--address", default=None)
+    p.add_argument("--resume", action="store_true", help="reset the runs' unfinished jobs first")
     p.set_defaults(func=schedule_command)
 
 
 def _start(
-    args: argparse.Namespace, run_ids: list[str], backend: str | None = None, address: str | None = None
+    args: argparse.Namespace,
+    run_ids: list[str],
+    backend: str | None = None,
+    address: str | None = None,
+    resume: bool = False,
 ) -> int:
     from orchestrator.scheduler import schedule
 
@@ -83,13 +92,21 @@ def _start(
         cmd = [sys.executable, "-m", "ghvae_cli.main", "schedule", *run_ids, "--runs-dir", str(args.runs_dir)]
         cmd += ["--backend", backend] if backend else []
         cmd += ["--address", address] if address else []
+        cmd += ["--resume"] if resume else []
         subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         print(f"scheduler started in the background; `ghvae status {run_ids[0]}` follows it", file=sys.stderr)
         return 0
-    states = schedule(args.runs_dir, run_ids, backend, address)
-    for run_id, state in states.items():
+    scheduler = schedule(args.runs_dir, run_ids, backend, address, resume=resume)
+    for run_id, state in scheduler.states.items():
         print(f"{run_id}: {state}", file=sys.stderr)
-    return 0 if all(s == "done" for s in states.values()) else 1
+    return _exit_code(scheduler)
+
+
+def _exit_code(scheduler: Scheduler) -> int:
+    """0 when every run is done; 128 + the signal that stopped it (130 for Ctrl-C); else 1."""
+    if scheduler.signal is not None:
+        return 128 + scheduler.signal
+    return 0 if all(s == "done" for s in scheduler.states.values()) else 1
 
 
 def submit_command(args: argparse.Namespace) -> int:
@@ -102,11 +119,11 @@ def submit_command(args: argparse.Namespace) -> int:
 
 
 def resume_command(args: argparse.Namespace) -> int:
-    from orchestrator.scheduler import reset_for_resume
+    from orchestrator.scheduler import refuse_if_driven
     from orchestrator.store import Store
 
-    reset_for_resume(Store(args.runs_dir), args.run)
-    return _start(args, [args.run])
+    refuse_if_driven(Store(args.runs_dir), args.run)  # the scheduler checks again as it takes the run
+    return _start(args, [args.run], resume=True)
 
 
 def finetune_command(args: argparse.Namespace) -> int:
@@ -121,16 +138,14 @@ def cancel_command(args: argparse.Namespace) -> int:
     from orchestrator.scheduler import cancel_run
     from orchestrator.store import Store
 
-    cancel_run(Store(args.runs_dir), args.run)
-    print(f"{args.run}: cancelling (jobs stop at their next step and keep a checkpoint)", file=sys.stderr)
+    print(f"{args.run}: {cancel_run(Store(args.runs_dir), args.run)}", file=sys.stderr)
     return 0
 
 
 def schedule_command(args: argparse.Namespace) -> int:
     from orchestrator.scheduler import schedule
 
-    states = schedule(args.runs_dir, args.runs, args.backend, args.address)
-    return 0 if all(s == "done" for s in states.values()) else 1
+    return _exit_code(schedule(args.runs_dir, args.runs, args.backend, args.address, resume=args.resume))
 
 
 def run_job_command(args: argparse.Namespace) -> int:
@@ -150,6 +165,7 @@ def status_command(args: argparse.Namespace) -> int:
     from orchestrator.store import Store
 
     store = Store(args.runs_dir)
+    store.mark_lost()  # runs and jobs whose processes are gone are shown as lost, not running
     if args.run is None:
         rows = [
             {k: r[k] for k in ("id", "name", "state", "backend", "created", "ended")} for r in store.runs()
@@ -238,7 +254,10 @@ def logs_command(args: argparse.Namespace) -> int:
     if args.follow and len(jobs) == 1:
         path = Path(jobs[0]["log_path"])
         offset = path.stat().st_size if path.is_file() else 0
-        while store.run(args.run)["state"] in ("pending", "running", "cancelling"):
+        while True:
+            store.mark_lost()  # a dead scheduler ends the follow instead of hanging it
+            if store.run(args.run)["state"] not in ("pending", "running", "cancelling"):
+                break
             if path.is_file() and path.stat().st_size > offset:
                 with open(path) as f:
                     f.seek(offset)

@@ -6,11 +6,14 @@ two plans submitted at once) never run the same job twice; finished jobs are nev
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import secrets
+import signal
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,8 +25,10 @@ from ghvae.fileio import atomic_write_json
 from orchestrator.backends import Backend, Handle, check_backend, job_argv, make_backend
 from orchestrator.jobs import Job, expand, final_job, resolve
 from orchestrator.plan import FinetuneSpec, Plan, load_plan, validate_plan_mapping
-from orchestrator.store import Store, _alive
+from orchestrator.store import ENDED, LEASE_SECONDS, Store, job_process_alive, lease_holder
 from orchestrator.worker import EXIT_CANCELLED, EXIT_INVALID_INPUT
+
+EXIT_UNKNOWN = -1  # an adopted process ended; not our child, so its exit status is not known
 
 
 def work_dir(runs_dir: Path, key: str) -> Path:
@@ -62,7 +67,7 @@ def create_runs(
             check_backend(backend or plan.resources.backend, address or plan.resources.address)
         except GhvaeError as error:
             raise GhvaeError(f"{plan_path}: resources: {error}") from None
-    store = Store(runs_dir)
+    store = Store(runs_dir, create=True)
     run_ids = []
     for overrides, plan in members:
         jobs = expand(plan)
@@ -118,6 +123,7 @@ def run_plan(store: Store, run_id: str) -> Plan:
 def add_finetune(store: Store, run_id: str, steps: int, lr: float | None) -> None:
     """Append end-to-end fine-tuning after the greedy stages of a run (and point run.json at it)."""
     plan = run_plan(store, run_id)
+    refuse_if_driven(store, run_id)
     if any(j["id"] == "finetune" for j in store.jobs(run_id)):
         raise GhvaeError(f"run {run_id} already has a fine-tuning job; `ghvae resume {run_id}` continues it")
     fields = {"steps": steps} | ({"lr": lr} if lr is not None else {})
@@ -132,31 +138,81 @@ def add_finetune(store: Store, run_id: str, steps: int, lr: float | None) -> Non
     store.set_run(run_id, state="pending", ended=None)
 
 
+def refuse_if_driven(store: Store, run_id: str) -> None:
+    """Refuse to touch a run another live scheduler drives (a second resume would launch its jobs twice)."""
+    run = store.run(run_id)
+    if run is None:
+        raise GhvaeError(f"no run {run_id!r} in {store.runs_dir}; `ghvae status` lists the runs")
+    holder = lease_holder(run)
+    if holder is not None and holder != os.getpid():
+        raise GhvaeError(
+            f"run {run_id} is driven by a live scheduler (pid {holder}); follow it with `ghvae status "
+            f"{run_id}`, or stop it with `ghvae cancel {run_id}` and resume after"
+        )
+
+
 def reset_for_resume(store: Store, run_id: str) -> None:
-    """Every job that is not done goes back to pending; done jobs are kept as they are."""
-    if store.run(run_id) is None:
-        raise GhvaeError(f"no run {run_id!r} in {store.runs_dir}")
+    """Every job that is not done, and whose process is gone, goes back to pending with a fresh budget of
+    retries; its attempt count is kept (it is history). Done jobs are kept as they are. Call it holding
+    the run's lease."""
+    retries = run_plan(store, run_id).resources.retries
     for job in store.jobs(run_id):
-        if job["state"] != "done" and not (job["state"] == "running" and _alive(job["pid"])):
-            store.set_job(run_id, job["id"], state="pending", attempts=0, exit_code=None)
+        if job["state"] == "done" or (job["state"] == "running" and job_process_alive(job)):
+            continue  # a live orphan is adopted by the scheduler, not relaunched
+        store.set_job(
+            run_id,
+            job["id"],
+            state="pending",
+            exit_code=None,
+            max_attempts=job["attempts"] + retries + 1,
+        )
     store.set_run(run_id, state="pending", ended=None)
 
 
-def cancel_run(store: Store, run_id: str) -> None:
-    """Ask the run's scheduler to stop its jobs at their next checkpoint; without one, signal them directly."""
+def cancel_run(store: Store, run_id: str) -> str:
+    """Ask the run's scheduler to stop its jobs at their next checkpoint; without one, signal them
+    directly. A run that has ended is left as it is. Returns what was done, for the user."""
+    store.mark_lost()
     run = store.run(run_id)
     if run is None:
-        raise GhvaeError(f"no run {run_id!r} in {store.runs_dir}")
-    store.set_run(run_id, state="cancelling")
-    if not _alive(run["scheduler_pid"]):
-        import signal
+        raise GhvaeError(f"no run {run_id!r} in {store.runs_dir}; `ghvae status` lists the runs")
+    if run["state"] in ENDED:
+        ended = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(run["ended"])) if run["ended"] else "?"
+        raise GhvaeError(
+            f"run {run_id} has already ended ({run['state']} at {ended}); there is nothing to cancel"
+        )
+    if lease_holder(run) is not None:
+        store.set_run(run_id, state="cancelling")
+        return "cancelling (jobs stop at their next step and keep a checkpoint)"
+    for job in store.jobs(run_id):
+        if job["state"] == "running" and job_process_alive(job):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(job["pid"], signal.SIGTERM)  # a stage checkpoints and exits
+        if job["state"] in ("running", "pending", "lost"):
+            store.set_job(run_id, job["id"], state="cancelled", ended=job["ended"] or time.time())
+    store.set_run(run_id, state="cancelled", ended=time.time())
+    return "cancelled (it had no scheduler; running jobs were asked to stop at a checkpoint)"
 
-        for job in store.jobs(run_id):
-            if job["state"] == "running" and _alive(job["pid"]):
-                os.killpg(job["pid"], signal.SIGTERM)
-            if job["state"] in ("running", "pending"):
-                store.set_job(run_id, job["id"], state="cancelled")
-        store.set_run(run_id, state="cancelled", ended=time.time())
+
+@dataclass
+class Adopted:
+    """A job process left running by a scheduler that died: not our child, so it is watched, not waited
+    for. It is done if it wrote its result; otherwise its exit status is unknown."""
+
+    job: dict[str, Any]
+
+    @property
+    def pid(self) -> int:
+        return self.job["pid"]
+
+    def poll(self) -> int | None:
+        if job_process_alive(self.job):
+            return None
+        return 0 if (Path(self.job["work_dir"]) / "result.json").is_file() else EXIT_UNKNOWN
+
+    def terminate(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.job["pid"], signal.SIGTERM)
 
 
 @dataclass
@@ -169,37 +225,80 @@ class Running:
 
 class Scheduler:
     def __init__(
-        self, store: Store, run_ids: list[str], backend: Backend, max_parallel: int, quiet: bool = False
+        self,
+        store: Store,
+        run_ids: list[str],
+        backend: Backend,
+        max_parallel: int,
+        quiet: bool = False,
+        resume: bool = False,
     ) -> None:
         self.store, self.run_ids, self.backend = store, run_ids, backend
         self.max_parallel = max_parallel
         self.running: dict[tuple[str, str], Running] = {}
         self.quiet = quiet
+        self.resume = resume
+        self.signal: int | None = None  # SIGINT or SIGTERM received: stop the jobs, record them cancelled
         self._plans: dict[str, Plan] = {}  # validated once per run, not at every launch
         self._last_report = 0.0
+        self._last_beat = 0.0
+        self.states: dict[str, str] = {}
 
     def say(self, message: str) -> None:
         if not self.quiet:
             print(message, file=sys.stderr, flush=True)
 
     def run(self) -> dict[str, str]:
-        for run_id in self.run_ids:
-            self.store.set_run(run_id, state="running", scheduler_pid=os.getpid())
+        held: list[str] = []
         try:
-            while True:
-                active = [r for r in self.run_ids if self.store.run(r)["state"] in ("running", "cancelling")]
-                self._reap()
-                if not active and not self.running:
-                    break
-                for run_id in active:
-                    self._advance(run_id)
-                self._report()
-                time.sleep(0.3)
+            for run_id in self.run_ids:
+                self.store.acquire_lease(run_id)
+                held.append(run_id)
+            for run_id in self.run_ids:
+                if self.resume:
+                    reset_for_resume(self.store, run_id)
+                self.store.set_run(run_id, state="running", ended=None)
+                self._adopt(run_id)
+            with _stop_on_signals(self):
+                self._loop()
         finally:
             for running in self.running.values():
                 running.handle.terminate()
             self.backend.close()
+            self.store.release_lease(held)
         return {r: self.store.run(r)["state"] for r in self.run_ids}
+
+    def _loop(self) -> None:
+        while True:
+            if self.signal is not None:
+                for run_id in self.run_ids:
+                    if self.store.run(run_id)["state"] == "running":
+                        self.store.set_run(run_id, state="cancelling")
+            active = [r for r in self.run_ids if self.store.run(r)["state"] in ("running", "cancelling")]
+            self._reap()
+            if not active and not self.running:
+                break
+            for run_id in active:
+                self._advance(run_id)
+            self._report()
+            if time.time() - self._last_beat > LEASE_SECONDS / 10:
+                self.store.beat(self.run_ids)
+                self._last_beat = time.time()
+            time.sleep(0.3)
+
+    def _adopt(self, run_id: str) -> None:
+        """Jobs a dead scheduler left `running` (or `lost`): a live one is watched to its end, as if this
+        scheduler had launched it; a dead one is pending again (a stage continues from its checkpoint)."""
+        for job in self.store.jobs(run_id):
+            if job["state"] not in ("running", "lost"):
+                continue
+            if job["state"] == "running" and job_process_alive(job):
+                self.store.claim(job["key"], run_id, job["id"])
+                self.store.set_job(run_id, job["id"], ended=None)
+                self.running[(run_id, job["id"])] = Running(run_id, job, Adopted(job))
+                self.say(f"[{run_id}] {job['id']}: adopted its running process (pid {job['pid']})")
+            else:
+                self.store.set_job(run_id, job["id"], state="pending", exit_code=None)
 
     # -- one pass over a run ---------------------------------------------------------------------------
     def _advance(self, run_id: str) -> None:
@@ -315,6 +414,9 @@ class Scheduler:
         elif code == EXIT_CANCELLED or self.store.run(run_id)["state"] == "cancelling":
             fields["state"] = "cancelled"
             self.say(f"[{run_id}] {job['id']}: cancelled at a checkpoint")
+        elif code == EXIT_UNKNOWN and job["attempts"] < job["max_attempts"]:
+            fields["state"] = "pending"
+            self.say(f"[{run_id}] {job['id']}: its adopted process ended without a result; retrying")
         elif code == EXIT_INVALID_INPUT:
             fields.update(state="pending", attempts=job["attempts"] - 1)
             for dep in self.store.jobs(run_id):
@@ -436,14 +538,41 @@ def default_parallel(store: Store, run_ids: list[str]) -> int:
     return max(1, int((os.cpu_count() or 1) / plan.resources.cpus_per_job))
 
 
+@contextlib.contextmanager
+def _stop_on_signals(scheduler: Scheduler) -> Iterator[None]:
+    """SIGINT (Ctrl-C) and SIGTERM stop the scheduler's jobs cleanly: each stage checkpoints and exits,
+    and is recorded as cancelled. Jobs run in their own sessions, so a terminal's Ctrl-C reaches only us."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, _frame: Any) -> None:
+        if scheduler.signal is None:
+            scheduler.say(f"{signal.Signals(signum).name}: stopping the jobs at their next checkpoint")
+        scheduler.signal = signum
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def schedule(
     runs_dir: Path,
     run_ids: list[str],
     backend: str | None = None,
     address: str | None = None,
     quiet: bool = False,
-) -> dict[str, str]:
+    resume: bool = False,
+) -> Scheduler:
+    """Drive the runs to their end; the returned scheduler holds their final states and any signal."""
     store = Store(runs_dir)
+    for run_id in run_ids:
+        refuse_if_driven(store, run_id)
     name = backend or store.run(run_ids[0])["backend"]
     plan = run_plan(store, run_ids[0])
     scheduler = Scheduler(
@@ -452,5 +581,7 @@ def schedule(
         make_backend(name, address or plan.resources.address),
         default_parallel(store, run_ids),
         quiet,
+        resume,
     )
-    return scheduler.run()
+    scheduler.states = scheduler.run()
+    return scheduler

@@ -520,3 +520,59 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
         job = next(j for j in expand(plan) if j.id == "eval-plan-1-oracle")
         keys[hold], argvs[hold] = job.key, command_argv("eval-plan", job.spec, tmp_path)
     assert "--hold" in argvs[True] and "--hold" not in argvs[False] and keys[True] != keys[False]
+
+
+def test_read_commands_never_create_a_runs_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    typo = tmp_path / "TYPO"
+    for argv in (["status"], ["status", "r"], ["logs", "r"], ["cancel", "r"], ["resume", "r"]):
+        err = refused([*argv, "--runs-dir", str(typo)], capsys)
+        assert f"no runs in {typo}: it has no state.sqlite" in err
+    assert not typo.exists()
+
+
+def test_a_damaged_or_emptied_state_database_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    for name, damage in (("garbage", b"this is not a database" * 100), ("emptied", b"")):
+        runs = tmp_path / name
+        Store(runs, create=True)
+        (runs / "tiny-1").mkdir()
+        (runs / "tiny-1" / "run.json").write_text("{}")
+        (runs / "state.sqlite").write_bytes(damage)
+        err = refused(["status", "--runs-dir", str(runs)], capsys)
+        assert f"{runs / 'state.sqlite'} is not a usable state database" in err
+        assert "1 run directories remain beside it" in err
+        assert (runs / "state.sqlite").read_bytes() == damage, "the damaged database was re-initialised"
+
+
+def test_an_internal_error_is_one_line_with_its_log_and_debug_prints_the_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ghvae_cli import cmd_orchestrator
+    from ghvae_cli.main import main
+
+    def broken(args: object) -> int:
+        raise ZeroDivisionError("a bug")
+
+    def interrupted(args: object) -> int:
+        raise KeyboardInterrupt
+
+    monkeypatch.setenv("GHVAE_LOG_DIR", str(tmp_path / "logs"))
+    monkeypatch.delenv("GHVAE_DEBUG", raising=False)
+    monkeypatch.setattr(cmd_orchestrator, "status_command", broken)
+    assert main(["status"]) == 1
+    err = capsys.readouterr().err
+    assert (
+        err.count("\n") == 1 and "internal error: ZeroDivisionError: a bug" in err and "Traceback" not in err
+    )
+    [log] = (tmp_path / "logs").iterdir()
+    assert str(log) in err and "ZeroDivisionError" in log.read_text() and "Traceback" in log.read_text()
+    for debug in (["--debug", "status"], ["status", "--debug"]):
+        with pytest.raises(ZeroDivisionError):
+            main(debug)
+    monkeypatch.setenv("GHVAE_DEBUG", "1")
+    with pytest.raises(ZeroDivisionError):
+        main(["status"])
+    monkeypatch.setattr(cmd_orchestrator, "status_command", interrupted)
+    assert main(["status"]) == 130
+    assert capsys.readouterr().err == "ghvae status: interrupted\n"

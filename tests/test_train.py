@@ -185,3 +185,21 @@ def test_ddp_two_processes_keep_identical_replicas(tmp_path: Path, synthetic_dat
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads((tmp_path / "ddp/result.json").read_text())
     assert result["world_size"] == 2 and result["replicas_identical"] is True
+
+
+def test_atomic_writes_get_the_mode_of_a_plain_file(tmp_path: Path) -> None:
+    import os
+
+    from ghvae.fileio import atomic_directory, atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "a.txt", "x")
+        atomic_directory(tmp_path / "d", lambda d: (d / "f").write_text("y"))
+        os.umask(0o077)
+        atomic_write_text(tmp_path / "private.txt", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+    assert (tmp_path / "private.txt").stat().st_mode & 0o777 == 0o600

@@ -261,3 +261,27 @@ def test_reads_the_local_hub_cache_offline(
     assert not (snap.root / ".ghvae-cache").exists()  # caches of Hub snapshots live outside them
     with pytest.raises(DataError, match="not on this machine"):
         WindowDataset("someone/absent", split="all", progress=False)
+
+
+def test_nan_or_infinite_actions_are_refused_when_the_dataset_opens(
+    dataset_root: Path, tmp_path: Path
+) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for bad in (np.nan, np.inf):
+        copy = tmp_path / f"bad-{bad}"
+        shutil.copytree(dataset_root, copy)
+        [data] = sorted((copy / "data").glob("chunk-*/file-*.parquet"))
+        table = pq.read_table(data)
+        actions = np.array(table.column("action").to_pylist(), np.float32)
+        actions[11, 1] = bad  # episode 1, frame 4
+        column = pa.array(list(actions), type=table.schema.field("action").type)
+        pq.write_table(table.set_column(table.schema.get_field_index("action"), "action", column), data)
+        with pytest.raises(
+            DataError, match=r"1 frames of 'action' hold NaN or infinite actions .* frame index 11"
+        ):
+            WindowDataset(copy, split="all", progress=False, context=2, horizon=3)
+        WindowDataset(
+            copy, split="all", progress=False, context=2, horizon=3, action_key=None
+        )  # the frames themselves are fine

@@ -198,6 +198,14 @@ class WindowDataset(Dataset):
                 )
             actions = read_column(self.layout, key).astype(np.float32).reshape(-1, shape[0])
             width = int(shape[0])
+            bad = ~np.isfinite(actions).all(axis=1)
+            if bad.any():
+                frame = int(np.flatnonzero(bad)[0])
+                raise DataError(
+                    f"{self.layout.source}: {int(bad.sum())} frames of {key!r} hold NaN or infinite actions "
+                    f"(the first at frame index {frame}); training on them gives a NaN loss. Fix or drop "
+                    "those episodes (or train without actions: action_key null)"
+                )
         if expected is not None and expected != width:
             raise DataError(
                 f"the model takes actions of width {expected} but {self.layout.source}'s "
@@ -295,7 +303,13 @@ class WindowDataset(Dataset):
                 f"no training episode of {self.layout.source} is longer than the stride {self.stride}"
             )
         used = np.concatenate(rows).astype(np.float64)
-        return {"mean": used.mean(0).tolist(), "std": used.std(0).tolist()}
+        mean, std = used.mean(0), used.std(0)
+        if not (np.isfinite(mean).all() and np.isfinite(std).all()):
+            raise DataError(
+                f"the statistics of {self.action_key!r} in {self.layout.source} overflow (mean {mean.tolist()}, "
+                f"std {std.tolist()}): its actions are too large to normalise; rescale them"
+            )
+        return {"mean": mean.tolist(), "std": std.tolist()}
 
     def episode_min_length(self) -> int:
         """The shortest episode of this split, in frames at the dataset's own rate."""
