@@ -25,7 +25,14 @@ from ghvae.fileio import atomic_write_json
 from orchestrator.backends import Backend, Handle, check_backend, job_argv, make_backend
 from orchestrator.jobs import Job, expand, final_job, resolve
 from orchestrator.plan import FinetuneSpec, Plan, load_plan, validate_plan_mapping
-from orchestrator.store import ENDED, LEASE_SECONDS, Store, job_process_alive, lease_holder
+from orchestrator.store import (
+    ENDED,
+    LEASE_SECONDS,
+    Store,
+    find_job_process,
+    job_process_alive,
+    lease_holder,
+)
 from orchestrator.worker import EXIT_CANCELLED, EXIT_INVALID_INPUT
 
 EXIT_UNKNOWN = -1  # an adopted process ended; not our child, so its exit status is not known
@@ -257,6 +264,8 @@ class Scheduler:
             for run_id in self.run_ids:
                 if self.resume:
                     reset_for_resume(self.store, run_id)
+                elif self.store.run(run_id)["state"] == "cancelled":
+                    continue  # cancelled before its (background) scheduler started: left as it is
                 self.store.set_run(run_id, state="running", ended=None)
                 self._adopt(run_id)
             with _stop_on_signals(self):
@@ -287,17 +296,21 @@ class Scheduler:
             time.sleep(0.3)
 
     def _adopt(self, run_id: str) -> None:
-        """Jobs a dead scheduler left `running` (or `lost`): a live one is watched to its end, as if this
-        scheduler had launched it; a dead one is pending again (a stage continues from its checkpoint)."""
+        """Jobs a dead scheduler left behind: a live process of one (recorded, or launched just before its
+        scheduler died) is watched to its end as if this scheduler had launched it (unless another live
+        scheduler claims that job); a job left `running` or `lost` without one is pending again (a stage
+        continues from its checkpoint)."""
         for job in self.store.jobs(run_id):
-            if job["state"] not in ("running", "lost"):
+            if job["state"] not in ("running", "lost", "pending"):
                 continue
-            if job["state"] == "running" and job_process_alive(job):
-                self.store.claim(job["key"], run_id, job["id"])
-                self.store.set_job(run_id, job["id"], ended=None)
+            pid = job["pid"] if job["state"] == "running" and job_process_alive(job) else None
+            pid = pid or find_job_process(job["work_dir"])
+            if pid is not None and self.store.claim(job["key"], run_id, job["id"]):
+                job.update(state="running", pid=pid, ended=None)
+                self.store.set_job(run_id, job["id"], state="running", pid=pid, ended=None)
                 self.running[(run_id, job["id"])] = Running(run_id, job, Adopted(job))
-                self.say(f"[{run_id}] {job['id']}: adopted its running process (pid {job['pid']})")
-            else:
+                self.say(f"[{run_id}] {job['id']}: adopted its running process (pid {pid})")
+            elif job["state"] != "pending":
                 self.store.set_job(run_id, job["id"], state="pending", exit_code=None)
 
     # -- one pass over a run ---------------------------------------------------------------------------

@@ -267,8 +267,11 @@ class Store:
                 holder = db.execute(
                     "SELECT * FROM jobs WHERE run_id = ? AND id = ?", (row["run_id"], row["job_id"])
                 ).fetchone()
-                if holder is not None and holder["state"] == "running" and job_process_alive(dict(holder)):
-                    return False  # an orphan of a dead scheduler works on it; its run's resume adopts it
+                orphan = (
+                    holder is not None and holder["state"] == "running" and job_process_alive(dict(holder))
+                )
+                if orphan and (row["run_id"], row["job_id"]) != (run_id, job_id):
+                    return False  # an orphan of a dead scheduler works on it; its own run adopts it
             db.execute(
                 "INSERT OR REPLACE INTO claims VALUES (?, ?, ?, ?, ?)",
                 (key, run_id, job_id, os.getpid(), time.time()),
@@ -311,7 +314,29 @@ def job_process_alive(job: dict[str, Any]) -> bool:
     return str(job["work_dir"]) in cmdline
 
 
+def find_job_process(work_dir: str) -> int | None:
+    """A live job process for this work directory that the store may not know of (its scheduler died
+    between launching it and recording its pid): a session leader whose command line names the directory.
+    Every job is launched in a session of its own; a user's shell or `tail -f` on its log is not."""
+    proc = Path("/proc")
+    if not proc.is_dir():
+        return None
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        pid = int(entry.name)
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            leader = os.getsid(pid) == pid
+        except (OSError, ProcessLookupError):
+            continue
+        if leader and work_dir in cmdline and pid != os.getpid() and _alive(pid):
+            return pid
+    return None
+
+
 def _alive(pid: int | None) -> bool:
+    """The process exists and is not a zombie (an orphan nobody reaps still answers signals)."""
     if not pid:
         return False
     try:
@@ -320,4 +345,8 @@ def _alive(pid: int | None) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[-1].split()[0] != "Z"

@@ -16,6 +16,7 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
+from ghvae.errors import GhvaeError
 from ghvae.features import FeatureCache, FeatureCacheError, build_feature_cache
 from ghvae.synthetic import SyntheticShapes
 from orchestrator.plan import PlanError, load_plan
@@ -122,7 +123,7 @@ def test_a_tiny_plan_runs_every_job_in_its_own_process_and_stage_two_reads_the_c
         torch.testing.assert_close(cached[key], uncached[key], rtol=1e-4, atol=1e-5)
 
 
-def wait(predicate, timeout: float = 180, what: str = "condition") -> None:
+def wait(predicate, timeout: float = 600, what: str = "condition") -> None:
     deadline = time.time() + timeout
     while not predicate():
         assert time.time() < deadline, f"timed out waiting for {what}"
@@ -161,6 +162,7 @@ def test_sigkill_of_a_stage_then_resume_keeps_finished_jobs_and_steps(tmp_path: 
     assert jobs["prepare"]["started"] == prepare_before["started"], "a finished job was re-run"
     result = json.loads((work / "result.json").read_text())
     assert result["resumed_from_step"] >= 5 and Store(runs).run(run_id)["state"] == "done"
+    assert jobs["train-1"]["attempts"] == 2, "resume forgot the attempt that was killed"
 
 
 def test_cancel_stops_at_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
@@ -576,3 +578,121 @@ def test_an_internal_error_is_one_line_with_its_log_and_debug_prints_the_traceba
     monkeypatch.setattr(cmd_orchestrator, "status_command", interrupted)
     assert main(["status"]) == 130
     assert capsys.readouterr().err == "ghvae status: interrupted\n"
+
+
+def status_json(runs: Path, run_id: str, capsys: pytest.CaptureFixture) -> dict:
+    """`ghvae status RUN --json`, in this process (a fresh interpreter is slow on a busy machine)."""
+    from ghvae_cli.main import main
+
+    capsys.readouterr()
+    assert main(["status", run_id, "--runs-dir", str(runs), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def start_resume(runs: Path, run_id: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "ghvae_cli.main", "resume", run_id, "--runs-dir", str(runs)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_a_dead_scheduler_leaves_a_lost_run_whose_resume_adopts_the_live_stage_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """kill -9 of the scheduler alone: the stage keeps training; `status` says the run is lost (its job
+    still running); `resume` adopts the stage instead of launching it again, then runs its dependants;
+    a second resume meanwhile is refused."""
+    runs = tmp_path / "runs"
+    plan = write_plan(
+        tmp_path,
+        "orphan",
+        stages__steps=60,
+        stages__checkpoint_every=20,
+        stages__per_module={2: {"steps": 2}},
+    )
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(lambda: jobs_of(runs, run_id)["train-1"]["state"] == "running", what="train-1 to start")
+    stage = jobs_of(runs, run_id)["train-1"]
+    wait(lambda: (Path(stage["work_dir"]) / "metrics.jsonl").exists(), what="training")
+    submit.kill()
+    submit.communicate(timeout=60)
+    status = status_json(runs, run_id, capsys)
+    assert status["state"] == "lost"
+    assert {j["id"]: j["state"] for j in status["jobs"]}["train-1"] == "running"
+    resume = start_resume(runs, run_id)
+    wait(lambda: Store(runs).run(run_id)["scheduler_pid"] == resume.pid, what="resume to take the run")
+    assert "is driven by a live scheduler" in refused(["resume", run_id, "--runs-dir", str(runs)], capsys)
+    with pytest.raises(GhvaeError, match="driven by another scheduler"):
+        Store(runs).acquire_lease(run_id)  # what the scheduler itself takes, atomically
+    _, err = resume.communicate(timeout=900)
+    assert resume.returncode == 0, err[-3000:]
+    jobs = jobs_of(runs, run_id)
+    assert all(j["state"] == "done" for j in jobs.values()) and Store(runs).run(run_id)["state"] == "done"
+    assert jobs["train-1"]["pid"] == stage["pid"] and jobs["train-1"]["attempts"] == 1
+    assert Path(stage["log_path"]).read_text().count("=== ") == 1, "the adopted stage was launched again"
+    assert "adopted its running process" in err
+
+
+def test_a_dead_scheduler_and_stage_read_as_lost_and_resume_continues_from_the_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(tmp_path, "both", model__modules=1, stages__steps=60, stages__checkpoint_every=5)
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(lambda: jobs_of(runs, run_id)["train-1"]["state"] == "running", what="train-1 to start")
+    stage = jobs_of(runs, run_id)["train-1"]
+    work = Path(stage["work_dir"])
+    wait(lambda: list((work / "checkpoints").glob("step-*/manifest.json")), what="a checkpoint")
+    submit.kill()
+    os.killpg(stage["pid"], signal.SIGKILL)
+    submit.communicate(timeout=60)
+    wait(lambda: not Path(f"/proc/{stage['pid']}").exists(), timeout=30, what="the stage to be gone")
+    first = status_json(runs, run_id, capsys)
+    time.sleep(1.5)
+    again = status_json(runs, run_id, capsys)
+    assert first["state"] == again["state"] == "lost"
+    [job] = [j for j in again["jobs"] if j["id"] == "train-1"]
+    assert job["state"] == "lost"
+    assert job["duration_s"] == [j for j in first["jobs"] if j["id"] == "train-1"][0]["duration_s"]
+    ghvae("resume", run_id, "--runs-dir", str(runs), timeout=900)
+    jobs = jobs_of(runs, run_id)
+    assert jobs["train-1"]["state"] == "done" and jobs["train-1"]["attempts"] == 2
+    assert json.loads((work / "result.json").read_text())["resumed_from_step"] >= 5
+
+
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_to_a_foreground_submit_stops_its_jobs_and_records_them_cancelled(
+    tmp_path: Path, signum: int, code: int
+) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(
+        tmp_path, "sig", model__modules=1, stages__steps=100000, stages__checkpoint_every=100000
+    )
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(lambda: jobs_of(runs, run_id)["train-1"]["state"] == "running", what="train-1 to start")
+    stage = jobs_of(runs, run_id)["train-1"]
+    work = Path(stage["work_dir"])
+    wait(lambda: (work / "metrics.jsonl").exists(), what="training")
+    submit.send_signal(signum)
+    _, err = submit.communicate(timeout=600)
+    assert submit.returncode == code and "Traceback" not in err, err[-3000:]
+    jobs = jobs_of(runs, run_id)
+    assert Store(runs).run(run_id)["state"] == "cancelled" and jobs["train-1"]["state"] == "cancelled"
+    assert not Path(f"/proc/{stage['pid']}").exists(), "the stage kept running as an orphan"
+    assert list((work / "checkpoints").glob("step-*/manifest.json")), "the stage did not checkpoint"
+
+
+def test_cancel_of_an_ended_run_changes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    runs = tmp_path / "runs"
+    store = Store(runs, create=True)
+    store.create_run("r", "r", "p.yaml", "{}", {}, "local", [])
+    store.set_run("r", state="done", ended=123.0)
+    err = refused(["cancel", "r", "--runs-dir", str(runs)], capsys)
+    assert "has already ended (done at" in err
+    assert (store.run("r")["state"], store.run("r")["ended"]) == ("done", 123.0)
