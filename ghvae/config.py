@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import typing
 from dataclasses import dataclass, field
@@ -113,7 +114,12 @@ def check_field_types(cls: type, data: dict[str, Any], where: str) -> None:
         else:
             continue
         if not ok:
-            raise GhvaeError(f"{where}.{name} must be {declared.__name__}, got {value!r}")
+            hint = ""
+            if declared is float and isinstance(value, str):
+                with contextlib.suppress(ValueError):
+                    float(value)
+                    hint = f" (YAML reads {value} as text: write it with a dot, e.g. 1.0e-5)"
+            raise GhvaeError(f"{where}.{name} must be {declared.__name__}, got {value!r}{hint}")
 
 
 PRESETS = ("tiny", "demo", "paper", "svg-demo")

@@ -253,7 +253,8 @@ class Scheduler:
 
     def say(self, message: str) -> None:
         if not self.quiet:
-            print(message, file=sys.stderr, flush=True)
+            with contextlib.suppress(OSError):  # a closed terminal or pipe must not stop the scheduler
+                print(message, file=sys.stderr, flush=True)
 
     def run(self) -> dict[str, str]:
         held: list[str] = []
@@ -283,6 +284,8 @@ class Scheduler:
                 for run_id in self.run_ids:
                     if self.store.run(run_id)["state"] == "running":
                         self.store.set_run(run_id, state="cancelling")
+                        name = signal.Signals(self.signal).name
+                        self.say(f"[{run_id}] {name}: stopping its jobs at their next checkpoint")
             active = [r for r in self.run_ids if self.store.run(r)["state"] in ("running", "cancelling")]
             self._reap()
             if not active and not self.running:
@@ -562,9 +565,7 @@ def _stop_on_signals(scheduler: Scheduler) -> Iterator[None]:
         return
 
     def stop(signum: int, _frame: Any) -> None:
-        if scheduler.signal is None:
-            scheduler.say(f"{signal.Signals(signum).name}: stopping the jobs at their next checkpoint")
-        scheduler.signal = signum
+        scheduler.signal = signum  # only a flag: the loop acts on it (no I/O inside a handler)
 
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

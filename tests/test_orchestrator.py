@@ -20,7 +20,7 @@ from ghvae.errors import GhvaeError
 from ghvae.features import FeatureCache, FeatureCacheError, build_feature_cache
 from ghvae.synthetic import SyntheticShapes
 from orchestrator.plan import PlanError, load_plan
-from orchestrator.store import Store
+from orchestrator.store import Store, job_process_alive
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -371,6 +371,7 @@ BAD_PLANS = [
     ({"stages__options": {"checkpoint_frozen": True}}, "stages.options.checkpoint_frozen: unknown option"),
     ({"model__overrides": {"betta": 1e-4}}, "unknown field(s) ['betta']"),
     ({"model__overrides": {"beta": "high"}}, "model.beta must be float, got 'high'"),
+    ({"model__overrides": {"beta": "1e-5"}}, "YAML reads 1e-5 as text: write it with a dot"),
     ({"model__overrides": {"modules": {7: {"channels": 8}}}}, "7 must be a module index 0..3"),
     ({"model__overrides": {"modules": {0: {"channels": "wide"}}}}, "model.modules[0].channels must be int"),
     # what the plan names on disk must exist (or be collected by the plan)
@@ -604,7 +605,8 @@ def test_a_dead_scheduler_leaves_a_lost_run_whose_resume_adopts_the_live_stage_o
 ) -> None:
     """kill -9 of the scheduler alone: the stage keeps training; `status` says the run is lost (its job
     still running); `resume` adopts the stage instead of launching it again, then runs its dependants;
-    a second resume meanwhile is refused."""
+    a second resume meanwhile is refused. The orphan is held with SIGSTOP until the resume has adopted
+    it, so the test does not depend on how fast this machine is."""
     runs = tmp_path / "runs"
     plan = write_plan(
         tmp_path,
@@ -619,15 +621,23 @@ def test_a_dead_scheduler_leaves_a_lost_run_whose_resume_adopts_the_live_stage_o
     stage = jobs_of(runs, run_id)["train-1"]
     wait(lambda: (Path(stage["work_dir"]) / "metrics.jsonl").exists(), what="training")
     submit.kill()
+    os.killpg(stage["pid"], signal.SIGSTOP)
     submit.communicate(timeout=60)
     status = status_json(runs, run_id, capsys)
     assert status["state"] == "lost"
     assert {j["id"]: j["state"] for j in status["jobs"]}["train-1"] == "running"
     resume = start_resume(runs, run_id)
-    wait(lambda: Store(runs).run(run_id)["scheduler_pid"] == resume.pid, what="resume to take the run")
+
+    def adopted() -> bool:
+        with Store(runs).connect() as db:
+            row = db.execute("SELECT pid FROM claims WHERE key = ?", (stage["key"],)).fetchone()
+        return row is not None and row["pid"] == resume.pid
+
+    wait(adopted, what="resume to adopt the stage")
     assert "is driven by a live scheduler" in refused(["resume", run_id, "--runs-dir", str(runs)], capsys)
     with pytest.raises(GhvaeError, match="driven by another scheduler"):
         Store(runs).acquire_lease(run_id)  # what the scheduler itself takes, atomically
+    os.killpg(stage["pid"], signal.SIGCONT)
     _, err = resume.communicate(timeout=900)
     assert resume.returncode == 0, err[-3000:]
     jobs = jobs_of(runs, run_id)
@@ -651,7 +661,7 @@ def test_a_dead_scheduler_and_stage_read_as_lost_and_resume_continues_from_the_c
     submit.kill()
     os.killpg(stage["pid"], signal.SIGKILL)
     submit.communicate(timeout=60)
-    wait(lambda: not Path(f"/proc/{stage['pid']}").exists(), timeout=30, what="the stage to be gone")
+    wait(lambda: not job_process_alive(stage), timeout=30, what="the stage to be gone")
     first = status_json(runs, run_id, capsys)
     time.sleep(1.5)
     again = status_json(runs, run_id, capsys)
@@ -684,7 +694,7 @@ def test_a_signal_to_a_foreground_submit_stops_its_jobs_and_records_them_cancell
     assert submit.returncode == code and "Traceback" not in err, err[-3000:]
     jobs = jobs_of(runs, run_id)
     assert Store(runs).run(run_id)["state"] == "cancelled" and jobs["train-1"]["state"] == "cancelled"
-    assert not Path(f"/proc/{stage['pid']}").exists(), "the stage kept running as an orphan"
+    assert not job_process_alive(stage), "the stage kept running as an orphan"
     assert list((work / "checkpoints").glob("step-*/manifest.json")), "the stage did not checkpoint"
 
 
