@@ -581,6 +581,10 @@ def test_an_internal_error_is_one_line_with_its_log_and_debug_prints_the_traceba
     assert capsys.readouterr().err == "ghvae status: interrupted\n"
 
 
+# Real processes, each a fresh interpreter importing torch: a minute or more on a busy 2-core machine.
+SLOW_MACHINE = pytest.mark.timeout(900)
+
+
 def status_json(runs: Path, run_id: str, capsys: pytest.CaptureFixture) -> dict:
     """`ghvae status RUN --json`, in this process (a fresh interpreter is slow on a busy machine)."""
     from ghvae_cli.main import main
@@ -600,6 +604,7 @@ def start_resume(runs: Path, run_id: str) -> subprocess.Popen:
     )
 
 
+@SLOW_MACHINE
 def test_a_dead_scheduler_leaves_a_lost_run_whose_resume_adopts_the_live_stage_once(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
@@ -647,6 +652,7 @@ def test_a_dead_scheduler_leaves_a_lost_run_whose_resume_adopts_the_live_stage_o
     assert "adopted its running process" in err
 
 
+@SLOW_MACHINE
 def test_a_dead_scheduler_and_stage_read_as_lost_and_resume_continues_from_the_checkpoint(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
@@ -675,6 +681,7 @@ def test_a_dead_scheduler_and_stage_read_as_lost_and_resume_continues_from_the_c
     assert json.loads((work / "result.json").read_text())["resumed_from_step"] >= 5
 
 
+@SLOW_MACHINE
 @pytest.mark.parametrize(("signum", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_to_a_foreground_submit_stops_its_jobs_and_records_them_cancelled(
     tmp_path: Path, signum: int, code: int
