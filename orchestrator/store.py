@@ -87,7 +87,11 @@ class Store:
                 columns = {r[1] for r in db.execute("PRAGMA table_info(runs)")}
                 for name, kind in ADDED_COLUMNS.items():
                     if name not in columns:
-                        db.execute(f"ALTER TABLE runs ADD COLUMN {name} {kind}")
+                        try:
+                            db.execute(f"ALTER TABLE runs ADD COLUMN {name} {kind}")
+                        except sqlite3.OperationalError as error:
+                            if "duplicate column" not in str(error):  # else another opener added it
+                                raise
         except sqlite3.DatabaseError as error:
             raise GhvaeError(self._damaged(str(error))) from None
 
