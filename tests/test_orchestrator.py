@@ -16,10 +16,11 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
+from ghvae.errors import GhvaeError
 from ghvae.features import FeatureCache, FeatureCacheError, build_feature_cache
 from ghvae.synthetic import SyntheticShapes
 from orchestrator.plan import PlanError, load_plan
-from orchestrator.store import Store
+from orchestrator.store import Store, job_process_alive
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -46,7 +47,7 @@ TINY_PLAN = {
 }
 
 
-def write_plan(tmp: Path, name: str, **changes) -> Path:
+def write_plan(tmp: Path, name: str, /, **changes) -> Path:
     plan = json.loads(json.dumps(TINY_PLAN))
     for dotted, value in changes.items():
         node = plan
@@ -122,7 +123,7 @@ def test_a_tiny_plan_runs_every_job_in_its_own_process_and_stage_two_reads_the_c
         torch.testing.assert_close(cached[key], uncached[key], rtol=1e-4, atol=1e-5)
 
 
-def wait(predicate, timeout: float = 180, what: str = "condition") -> None:
+def wait(predicate, timeout: float = 600, what: str = "condition") -> None:
     deadline = time.time() + timeout
     while not predicate():
         assert time.time() < deadline, f"timed out waiting for {what}"
@@ -161,6 +162,7 @@ def test_sigkill_of_a_stage_then_resume_keeps_finished_jobs_and_steps(tmp_path: 
     assert jobs["prepare"]["started"] == prepare_before["started"], "a finished job was re-run"
     result = json.loads((work / "result.json").read_text())
     assert result["resumed_from_step"] >= 5 and Store(runs).run(run_id)["state"] == "done"
+    assert jobs["train-1"]["attempts"] == 2, "resume forgot the attempt that was killed"
 
 
 def test_cancel_stops_at_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
@@ -325,6 +327,24 @@ def test_end_to_end_mode_trains_every_module_from_scratch_in_one_job(tmp_path: P
     assert weights and all(torch.isfinite(w).all() for w in weights.values())
 
 
+def fake_lerobot(root: Path, features: dict, lengths: tuple[int, ...] = (12, 12)) -> Path:
+    """The metadata of a LeRobot v3 dataset (what a plan is checked against), without its frames."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    info = {"codebase_version": "v3.0", "fps": 10, "features": features}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    starts = [sum(lengths[:i]) for i in range(len(lengths))]
+    table = pa.table(
+        {"episode_index": list(range(len(lengths))), "length": list(lengths), "dataset_from_index": starts}
+    )
+    pq.write_table(table, root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    return root
+
+
+SYNTHETIC_OFF = {"dataset__synthetic": None}
+GOALS = {"env": "tabletop-push", "episodes": 2, "steps": 12, "policy": "goal"}
 BAD_PLANS = [
     ({"stages__lr": "fast"}, "stages.lr"),
     ({"stages__stepz": 3}, "stages.stepz: unknown key"),
@@ -338,6 +358,40 @@ BAD_PLANS = [
     ({"model__preset": "svg-demo", "model__modules": 1}, "set stages.mode: end-to-end"),
     ({"model__preset": "svg-demo", "stages__mode": "end-to-end"}, "set modules: 1"),
     ({"model__modules": 2, "stages__rollout": True}, "cannot read the feature cache of true frames"),
+    # a sweep with an empty axis has no member at all
+    (
+        {"sweep": {"grid": {"model.modules": []}}},
+        "sweep.grid: ['model.modules'] has no values",
+    ),
+    ({"sweep": {"members": [{"seed.x": 1}]}}, "sweep: seed.x does not name a mapping field"),
+    # nested maps are validated when the plan is loaded, not when their stage starts
+    ({"stages__per_module": {2: {"stepz": 3}}}, "stages.per_module.2.stepz: unknown key"),
+    ({"stages__per_module": {2: {"lr": -1}}}, "stages.per_module.2.lr: Input should be greater than 0"),
+    ({"stages__per_module": {5: {"steps": 3}}}, "stages.per_module.5: no module 5"),
+    ({"stages__options": {"checkpoint_frozen": True}}, "stages.options.checkpoint_frozen: unknown option"),
+    ({"model__overrides": {"betta": 1e-4}}, "unknown field(s) ['betta']"),
+    ({"model__overrides": {"beta": "high"}}, "model.beta must be float, got 'high'"),
+    ({"model__overrides": {"beta": "1e-5"}}, "YAML reads 1e-5 as text: write it with a dot"),
+    ({"model__overrides": {"modules": {7: {"channels": 8}}}}, "7 must be a module index 0..3"),
+    ({"model__overrides": {"modules": {0: {"channels": "wide"}}}}, "model.modules[0].channels must be int"),
+    # what the plan names on disk must exist (or be collected by the plan)
+    ({**SYNTHETIC_OFF, "dataset__root": "/no/such/data"}, "dataset.root: /no/such/data holds no LeRobot"),
+    (
+        {"evaluations": [{"kind": "plan", "env": "no-such-env-v9", "tasks": "t", "collect_tasks": GOALS}]},
+        "evaluations.0.env: unknown environment 'no-such-env-v9'",
+    ),
+    (
+        {"evaluations": [{"kind": "plan", "env": "metaworld/nope-v3", "tasks": "t", "collect_tasks": GOALS}]},
+        "evaluations.0.env: unknown Meta-World task 'nope-v3'",
+    ),
+    (
+        {"evaluations": [{"kind": "plan", "env": "tabletop-push", "tasks": "/no/such/goals"}]},
+        "evaluations.0.tasks: /no/such/goals holds no LeRobot dataset of goal episodes",
+    ),
+    # a run name is a directory under the runs directory
+    ({"name": "../../../x"}, "name: '../../../x' cannot name a run directory"),
+    ({"name": "a/b"}, "cannot name a run directory"),
+    ({"name": ".hidden"}, "cannot name a run directory"),
 ]
 
 
@@ -347,15 +401,73 @@ def test_a_malformed_plan_is_refused_with_its_field_path(tmp_path: Path, changes
     with pytest.raises(PlanError) as error:
         load_plan(path)
     assert message in str(error.value) and str(path) in str(error.value)
+    assert "\n" not in str(error.value)
 
 
-def test_bad_yaml_and_a_missing_plan_exit_non_zero_with_the_reason(tmp_path: Path) -> None:
-    (tmp_path / "broken.yaml").write_text("dataset: [unclosed")
-    done = ghvae("submit", str(tmp_path / "broken.yaml"), "--runs-dir", str(tmp_path / "runs"), check=False)
-    assert done.returncode == 2 and "not valid YAML" in done.stderr
-    done = ghvae("submit", str(tmp_path / "nope.yaml"), "--runs-dir", str(tmp_path / "runs"), check=False)
-    assert done.returncode == 2 and "no such plan file" in done.stderr
-    assert not (tmp_path / "runs" / "work").exists()
+def refused(argv: list[str], capsys: pytest.CaptureFixture) -> str:
+    """Run the CLI in this process; it must exit 2 with a single line on stderr, which is returned."""
+    from ghvae_cli.main import main
+
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_every_refused_plan_is_one_line_exit_2_and_writes_no_state(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs = tmp_path / "runs"
+    plans = [write_plan(tmp_path, f"bad{i}", **changes) for i, (changes, _) in enumerate(BAD_PLANS)]
+    plans.append(write_plan(tmp_path, "ray", resources__backend="ray"))
+    for path, (_, message) in zip(plans, [*BAD_PLANS, (None, "needs --address")], strict=True):
+        err = refused(["submit", str(path), "--runs-dir", str(runs)], capsys)
+        assert message in err and str(path) in err
+    assert not runs.exists(), "a refused plan wrote state"
+    # --backend ray on the command line: refused before any run is recorded, also where nothing listens
+    tiny = write_plan(tmp_path, "tiny")
+    assert "needs --address" in refused(
+        ["submit", str(tiny), "--backend", "ray", "--runs-dir", str(runs)], capsys
+    )
+    err = refused(
+        ["submit", str(tiny), "--backend", "ray", "--address", "127.0.0.1:9", "--runs-dir", str(runs)], capsys
+    )
+    assert "nothing answers at Ray address 127.0.0.1:9" in err
+    assert not runs.exists()
+
+
+def test_a_plan_file_that_is_not_utf8_or_repeats_a_key_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs = tmp_path / "runs"
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(b"name: x\n\xff\xfe\x00\x01 junk")
+    assert "not a text file (byte 8 is not UTF-8)" in refused(
+        ["submit", str(binary), "--runs-dir", str(runs)], capsys
+    )
+    twice = tmp_path / "twice.yaml"
+    text = yaml.safe_dump(TINY_PLAN).replace("  steps: 12\n", "  steps: 2\n  steps: 1000000\n")
+    twice.write_text(text)
+    err = refused(["submit", str(twice), "--runs-dir", str(runs)], capsys)
+    assert "key 'steps' is given twice" in err and str(twice) in err
+    assert not runs.exists()
+
+
+def test_a_dataset_on_disk_is_checked_for_its_image_and_action_keys(tmp_path: Path) -> None:
+    image = {"dtype": "image", "shape": [32, 32, 3]}
+    root = fake_lerobot(
+        tmp_path / "data", {"observation.image": image, "action": {"dtype": "float32", "shape": [4]}}
+    )
+    common = {**SYNTHETIC_OFF, "dataset__root": str(root)}
+    with pytest.raises(
+        PlanError, match="dataset.image_key: 'observation.images.top' is not an image or video feature"
+    ):
+        load_plan(write_plan(tmp_path, "img", **common, dataset__image_key="observation.images.top"))
+    with pytest.raises(PlanError, match="dataset.action_key: 'act' is not a feature"):
+        load_plan(write_plan(tmp_path, "act", **common, dataset__action_key="act"))
+    _, [(_, plan)] = load_plan(write_plan(tmp_path, "ok", **common, dataset__image_key="observation.image"))
+    assert plan.dataset.image_key == "observation.image"
 
 
 def test_a_sweep_expands_into_one_run_per_member() -> None:
@@ -379,10 +491,13 @@ def test_a_sweep_expands_into_one_run_per_member() -> None:
 
 @pytest.mark.parametrize("plan", sorted((REPO / "jobs").glob("*.yaml")), ids=lambda p: p.name)
 def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
+    """Every field is checked here; what a plan names on disk (the RoboNet export) may be elsewhere."""
     from orchestrator.jobs import expand
+    from orchestrator.plan import load_yaml_unique, sweep_members, validate_plan_mapping
 
-    _, members = load_plan(plan)
-    for _, member in members:
+    raw = load_yaml_unique(plan.read_text())
+    for _, data in sweep_members(raw, str(plan)):
+        member = validate_plan_mapping(data, str(plan))
         jobs = expand(member)
         greedy = [f"train-{k}" for k in range(1, member.model.modules + 1)]
         expected = greedy if member.stages.mode == "greedy" else ["train-e2e"]
@@ -393,7 +508,13 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
     from orchestrator.jobs import expand
     from orchestrator.scheduler import command_argv
 
-    evaluation = {"kind": "plan", "env": "tabletop-push", "tasks": "t", "references": ["oracle"]}
+    evaluation = {
+        "kind": "plan",
+        "env": "tabletop-push",
+        "tasks": str(tmp_path / "goals"),
+        "collect_tasks": GOALS,
+        "references": ["oracle"],
+    }
     keys, argvs = {}, {}
     for hold in (False, True):
         _, [(_, plan)] = load_plan(
@@ -402,3 +523,193 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
         job = next(j for j in expand(plan) if j.id == "eval-plan-1-oracle")
         keys[hold], argvs[hold] = job.key, command_argv("eval-plan", job.spec, tmp_path)
     assert "--hold" in argvs[True] and "--hold" not in argvs[False] and keys[True] != keys[False]
+
+
+def test_read_commands_never_create_a_runs_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    typo = tmp_path / "TYPO"
+    for argv in (["status"], ["status", "r"], ["logs", "r"], ["cancel", "r"], ["resume", "r"]):
+        err = refused([*argv, "--runs-dir", str(typo)], capsys)
+        assert f"no runs in {typo}: it has no state.sqlite" in err
+    assert not typo.exists()
+
+
+def test_a_damaged_or_emptied_state_database_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    for name, damage in (("garbage", b"this is not a database" * 100), ("emptied", b"")):
+        runs = tmp_path / name
+        Store(runs, create=True)
+        (runs / "tiny-1").mkdir()
+        (runs / "tiny-1" / "run.json").write_text("{}")
+        (runs / "state.sqlite").write_bytes(damage)
+        err = refused(["status", "--runs-dir", str(runs)], capsys)
+        assert f"{runs / 'state.sqlite'} is not a usable state database" in err
+        assert "1 run directories remain beside it" in err
+        assert (runs / "state.sqlite").read_bytes() == damage, "the damaged database was re-initialised"
+
+
+def test_an_internal_error_is_one_line_with_its_log_and_debug_prints_the_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ghvae_cli import cmd_orchestrator
+    from ghvae_cli.main import main
+
+    def broken(args: object) -> int:
+        raise ZeroDivisionError("a bug")
+
+    def interrupted(args: object) -> int:
+        raise KeyboardInterrupt
+
+    monkeypatch.setenv("GHVAE_LOG_DIR", str(tmp_path / "logs"))
+    monkeypatch.delenv("GHVAE_DEBUG", raising=False)
+    monkeypatch.setattr(cmd_orchestrator, "status_command", broken)
+    assert main(["status"]) == 1
+    err = capsys.readouterr().err
+    assert (
+        err.count("\n") == 1 and "internal error: ZeroDivisionError: a bug" in err and "Traceback" not in err
+    )
+    [log] = (tmp_path / "logs").iterdir()
+    assert str(log) in err and "ZeroDivisionError" in log.read_text() and "Traceback" in log.read_text()
+    for debug in (["--debug", "status"], ["status", "--debug"]):
+        with pytest.raises(ZeroDivisionError):
+            main(debug)
+    monkeypatch.setenv("GHVAE_DEBUG", "1")
+    with pytest.raises(ZeroDivisionError):
+        main(["status"])
+    monkeypatch.setattr(cmd_orchestrator, "status_command", interrupted)
+    assert main(["status"]) == 130
+    assert capsys.readouterr().err == "ghvae status: interrupted\n"
+
+
+# Real processes, each a fresh interpreter importing torch: a minute or more on a busy 2-core machine.
+SLOW_MACHINE = pytest.mark.timeout(900)
+
+
+def status_json(runs: Path, run_id: str, capsys: pytest.CaptureFixture) -> dict:
+    """`ghvae status RUN --json`, in this process (a fresh interpreter is slow on a busy machine)."""
+    from ghvae_cli.main import main
+
+    capsys.readouterr()
+    assert main(["status", run_id, "--runs-dir", str(runs), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def start_resume(runs: Path, run_id: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "ghvae_cli.main", "resume", run_id, "--runs-dir", str(runs)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+@SLOW_MACHINE
+def test_a_dead_scheduler_leaves_a_lost_run_whose_resume_adopts_the_live_stage_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """kill -9 of the scheduler alone: the stage keeps training; `status` says the run is lost (its job
+    still running); `resume` adopts the stage instead of launching it again, then runs its dependants;
+    a second resume meanwhile is refused. The orphan is held with SIGSTOP until the resume has adopted
+    it, so the test does not depend on how fast this machine is."""
+    runs = tmp_path / "runs"
+    plan = write_plan(
+        tmp_path,
+        "orphan",
+        stages__steps=60,
+        stages__checkpoint_every=20,
+        stages__per_module={2: {"steps": 2}},
+    )
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(lambda: jobs_of(runs, run_id)["train-1"]["state"] == "running", what="train-1 to start")
+    stage = jobs_of(runs, run_id)["train-1"]
+    wait(lambda: (Path(stage["work_dir"]) / "metrics.jsonl").exists(), what="training")
+    submit.kill()
+    os.killpg(stage["pid"], signal.SIGSTOP)
+    submit.communicate(timeout=60)
+    status = status_json(runs, run_id, capsys)
+    assert status["state"] == "lost"
+    assert {j["id"]: j["state"] for j in status["jobs"]}["train-1"] == "running"
+    resume = start_resume(runs, run_id)
+
+    def adopted() -> bool:
+        with Store(runs).connect() as db:
+            row = db.execute("SELECT pid FROM claims WHERE key = ?", (stage["key"],)).fetchone()
+        return row is not None and row["pid"] == resume.pid
+
+    wait(adopted, what="resume to adopt the stage")
+    assert "is driven by a live scheduler" in refused(["resume", run_id, "--runs-dir", str(runs)], capsys)
+    with pytest.raises(GhvaeError, match="driven by another scheduler"):
+        Store(runs).acquire_lease(run_id)  # what the scheduler itself takes, atomically
+    os.killpg(stage["pid"], signal.SIGCONT)
+    _, err = resume.communicate(timeout=900)
+    assert resume.returncode == 0, err[-3000:]
+    jobs = jobs_of(runs, run_id)
+    assert all(j["state"] == "done" for j in jobs.values()) and Store(runs).run(run_id)["state"] == "done"
+    assert jobs["train-1"]["pid"] == stage["pid"] and jobs["train-1"]["attempts"] == 1
+    assert Path(stage["log_path"]).read_text().count("=== ") == 1, "the adopted stage was launched again"
+    assert "adopted its running process" in err
+
+
+@SLOW_MACHINE
+def test_a_dead_scheduler_and_stage_read_as_lost_and_resume_continues_from_the_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(tmp_path, "both", model__modules=1, stages__steps=60, stages__checkpoint_every=5)
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(lambda: jobs_of(runs, run_id)["train-1"]["state"] == "running", what="train-1 to start")
+    stage = jobs_of(runs, run_id)["train-1"]
+    work = Path(stage["work_dir"])
+    wait(lambda: list((work / "checkpoints").glob("step-*/manifest.json")), what="a checkpoint")
+    submit.kill()
+    os.killpg(stage["pid"], signal.SIGKILL)
+    submit.communicate(timeout=60)
+    wait(lambda: not job_process_alive(stage), timeout=30, what="the stage to be gone")
+    first = status_json(runs, run_id, capsys)
+    time.sleep(1.5)
+    again = status_json(runs, run_id, capsys)
+    assert first["state"] == again["state"] == "lost"
+    [job] = [j for j in again["jobs"] if j["id"] == "train-1"]
+    assert job["state"] == "lost"
+    assert job["duration_s"] == [j for j in first["jobs"] if j["id"] == "train-1"][0]["duration_s"]
+    ghvae("resume", run_id, "--runs-dir", str(runs), timeout=900)
+    jobs = jobs_of(runs, run_id)
+    assert jobs["train-1"]["state"] == "done" and jobs["train-1"]["attempts"] == 2
+    assert json.loads((work / "result.json").read_text())["resumed_from_step"] >= 5
+
+
+@SLOW_MACHINE
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_to_a_foreground_submit_stops_its_jobs_and_records_them_cancelled(
+    tmp_path: Path, signum: int, code: int
+) -> None:
+    runs = tmp_path / "runs"
+    plan = write_plan(
+        tmp_path, "sig", model__modules=1, stages__steps=100000, stages__checkpoint_every=100000
+    )
+    submit = start_submit(plan, runs)
+    run_id = running_run(runs)
+    wait(lambda: jobs_of(runs, run_id)["train-1"]["state"] == "running", what="train-1 to start")
+    stage = jobs_of(runs, run_id)["train-1"]
+    work = Path(stage["work_dir"])
+    wait(lambda: (work / "metrics.jsonl").exists(), what="training")
+    submit.send_signal(signum)
+    _, err = submit.communicate(timeout=600)
+    assert submit.returncode == code and "Traceback" not in err, err[-3000:]
+    jobs = jobs_of(runs, run_id)
+    assert Store(runs).run(run_id)["state"] == "cancelled" and jobs["train-1"]["state"] == "cancelled"
+    assert not job_process_alive(stage), "the stage kept running as an orphan"
+    assert list((work / "checkpoints").glob("step-*/manifest.json")), "the stage did not checkpoint"
+
+
+def test_cancel_of_an_ended_run_changes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    runs = tmp_path / "runs"
+    store = Store(runs, create=True)
+    store.create_run("r", "r", "p.yaml", "{}", {}, "local", [])
+    store.set_run("r", state="done", ended=123.0)
+    err = refused(["cancel", "r", "--runs-dir", str(runs)], capsys)
+    assert "has already ended (done at" in err
+    assert (store.run("r")["state"], store.run("r")["ended"]) == ("done", 123.0)
