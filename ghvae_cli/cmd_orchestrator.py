@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 DEFAULT_RUNS = Path("runs")
 
@@ -202,11 +203,10 @@ def status_command(args: argparse.Namespace) -> int:
         return 0
     print(f"{args.run}: {run['state']}")
     _table(
-        ["job", "kind", "module", "state", "attempts", "duration", "peak memory", "last loss"],
+        ["job", "module", "state", "tries", "time", "peak memory", "last loss"],  # kind: in --json
         [
             [
                 r["id"],
-                r["kind"],
                 r["module"] or "",
                 r["state"] + (" (reused)" if r["reused"] else ""),
                 r["attempts"],
@@ -249,11 +249,21 @@ def logs_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _table(header: list[str], rows: list[list]) -> None:
+def _table(header: list[str], rows: list[list], console: Any = None) -> None:
+    """A rich table that never cuts a word short: the first column (the id a user types next) never wraps,
+    the others wrap only between words, so a narrow terminal shows every job name and number whole."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(*header)
-    for row in rows:
-        table.add_row(*(str(c) for c in row))
-    Console().print(table)
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    cells = [[str(c) for c in row] for row in rows]
+    for i, name in enumerate(header):
+        column = [name, *(row[i] for row in cells)]
+        if i == 0:
+            table.add_column(name, no_wrap=True, min_width=max(len(c) for c in column))
+        else:
+            table.add_column(name, min_width=max(len(w) for c in column for w in c.split() or [""]))
+    for row in cells:
+        table.add_row(*row)
+    (console or Console()).print(table)
