@@ -148,6 +148,18 @@ def stages_section(jobs: list[dict[str, Any]], videos: dict[str, Any], run_dir: 
     return lines + _table(header, rows) + ["", *pictures]
 
 
+def state_line(run_state: str, jobs: list[dict[str, Any]]) -> str:
+    """What the report covers. The report job is the run's last, so while it writes the run is still
+    `running`: the state of the jobs it reports on is the truth, not the run's."""
+    counts: dict[str, int] = {}
+    for job in jobs:
+        counts[job["state"]] = counts.get(job["state"], 0) + 1
+    if counts.get("done", 0) == len(jobs):
+        return f"every job done ({len(jobs)} of {len(jobs)})"
+    shown = ", ".join(f"{n} {state}" for state, n in sorted(counts.items()))
+    return f"run {run_state}; of its {len(jobs)} jobs {shown} (this report covers the finished ones)"
+
+
 def build_report(run_id: str, runs_dir: Path) -> Path:
     from orchestrator.store import Store, job_result
 
@@ -162,7 +174,7 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
         "",
         f"Plan: `{run['plan_path']}`"
         + (f", sweep member `{run['overrides']}`" if run["overrides"] not in ("{}", None) else ""),
-        f"State: {run['state']}, written {time.strftime('%Y-%m-%d %H:%M')}.",
+        f"State: {state_line(run['state'], jobs)}, written {time.strftime('%Y-%m-%d %H:%M')}.",
         "",
     ]
 

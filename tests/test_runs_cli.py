@@ -63,3 +63,20 @@ def test_status_shows_every_job_name_whole_in_an_80_column_terminal(
         assert job_id in first_words, f"{job_id} not shown whole:\n{out}"
     assert "…" not in out and max(len(line) for line in out.splitlines()) <= 80
     assert "0.1235" in out and "3.00" in out  # numbers are whole too
+
+
+def test_the_report_written_by_the_runs_last_job_says_every_job_is_done(tmp_path: Path) -> None:
+    from ghvae_cli.cmd_report import build_report
+
+    runs = tmp_path / "runs"
+    [run_id] = create_runs(write(tmp_path, TINY), runs)
+    store = Store(runs)
+    store.set_run(run_id, state="running")
+    store.set_job(run_id, "prepare", state="done")
+    store.set_job(run_id, "train-1", state="running")
+    text = build_report(run_id, runs).read_text()  # `ghvae report RUN` typed while the run goes on
+    assert "State: run running; of its 4 jobs 1 done, 2 pending, 1 running" in text
+    for job in store.jobs(run_id):
+        store.set_job(run_id, job["id"], state="running" if job["kind"] == "report" else "done")
+    text = build_report(run_id, runs).read_text()  # what the report job itself writes
+    assert "State: every job done (4 of 4)" in text and "running" not in text
