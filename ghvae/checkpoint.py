@@ -7,6 +7,7 @@ file can be copied from an earlier checkpoint (frozen modules), which keeps them
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -53,7 +54,7 @@ def save_checkpoint(
                 entry = read_manifest(copy_from[name])["files"].get(f"{name}.safetensors")
                 if entry is None:
                     raise CheckpointError(f"{copy_from[name]} has no part {name!r} to copy")
-                shutil.copyfile(source, target)
+                _link_or_copy(source, target)
                 files[target.name] = entry
             else:
                 state = {k: v.detach().contiguous().cpu() for k, v in all_parts[name].state_dict().items()}
@@ -76,6 +77,15 @@ def save_checkpoint(
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
 
     atomic_directory(Path(path), write)
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    """A hard link where the filesystem allows (checkpoint files are never changed in place, so sharing
+    one is safe and an in-stage checkpoint costs no disk for its frozen parts), else a copy."""
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copyfile(source, target)
 
 
 def read_manifest(path: Path) -> dict[str, Any]:

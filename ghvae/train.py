@@ -355,6 +355,11 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
     )
     metrics: dict[str, float] = {}
     started = time.time()
+    # Every checkpoint (in-stage or final) holds all parts, so each loads as a model; frozen parts are
+    # linked or copied from init byte for byte.
+    copy_from = {
+        name: Path(config.init) for name in model_parts(model) if name not in trained and config.init
+    }
     try:
         for step in range(start_step, config.steps):
             for group in optimizer.param_groups:
@@ -396,7 +401,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
                     output / "checkpoints" / f"step-{done:08d}",
                     model,
                     {**info, "step": done},
-                    parts=trained,
+                    copy_from=copy_from,
                     optimizer=optimizer,
                 )
                 _prune(output, config.keep_checkpoints)
@@ -431,9 +436,6 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         "model": str(output / "model"),
     }
     if world.is_main:
-        copy_from = {
-            name: Path(config.init) for name in model_parts(model) if name not in trained and config.init
-        }
         final = output / "model"
         if final.exists():  # a previous attempt died between writing the model and the result
             shutil.rmtree(final)

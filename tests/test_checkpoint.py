@@ -86,3 +86,43 @@ def test_a_manifest_that_is_not_json_is_explained(tmp_path: Path) -> None:
     (path / "manifest.json").write_text(json.dumps({"format": "pickle"}))
     with pytest.raises(CheckpointError, match="format 'pickle'"):
         load_model(path)
+
+
+def test_an_in_stage_checkpoint_loads_like_a_stages_model_and_fine_tunes(
+    tmp_path: Path, synthetic_data: dict, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import ghvae.train
+    from ghvae.train import StageConfig, train_stage
+
+    def stage(name: str, k: int, mode: str = "greedy", **fields) -> StageConfig:
+        model = load_model_config("tiny", num_modules=k).to_dict()
+        return StageConfig(
+            output=str(tmp_path / name),
+            model=model,
+            data=synthetic_data,
+            mode=mode,
+            batch_size=4,
+            val_batches=1,
+            **fields,
+        )
+
+    first = train_stage(stage("s1", 1, steps=2))
+
+    class Interrupted(Exception):
+        pass
+
+    def interrupted(*args, **kwargs):
+        raise Interrupted  # the stage dies after its loop: its step checkpoints stay on disk
+
+    with monkeypatch.context() as patch:
+        patch.setattr(ghvae.train, "evaluate", interrupted)
+        with pytest.raises(Interrupted):
+            train_stage(stage("s2", 2, steps=4, checkpoint_every=2, init=first["model"]))
+    step = tmp_path / "s2/checkpoints/step-00000002"
+    model, manifest = load_model(step)
+    assert model.num_modules == 2 and manifest["info"]["step"] == 2
+    frozen = tmp_path / "s1/model/module_1.safetensors"
+    assert (step / "module_1.safetensors").read_bytes() == frozen.read_bytes()
+    torch.testing.assert_close(model.actions.mean, load_model(first["model"])[0].actions.mean)
+    tuned = train_stage(stage("ft", 2, mode="e2e", steps=2, init=str(step)))
+    assert tuned["val_loss"] > 0 and load_model(tmp_path / "ft/model")[0].num_modules == 2
