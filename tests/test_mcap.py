@@ -377,3 +377,44 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         main(["import-mcap", str(bag), "--image-topic", "/x", "--out", str(tmp_path / "y"), "--quiet"]) == 2
     )
     assert "no image topic '/x'" in capsys.readouterr().err
+
+
+def _lagging_actions_file(path: Path, n: int, lag_ns: int, first_action: int = 0) -> None:
+    """n images at 10 Hz, action k logged lag_ns after image k (from image first_action on)."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        schema = writer.register_schema("foxglove.CompressedImage", "jsonschema", b"{}")
+        images = writer.register_channel("/cam", "json", schema)
+        commands = writer.register_channel(
+            "/command", "json", writer.register_schema("C", "jsonschema", b"{}")
+        )
+        for k in range(n):
+            t = BASE + k * 100_000_000
+            body = {"format": "png", "data": base64.b64encode(png(frame(k))).decode()}
+            writer.add_message(images, log_time=t, publish_time=t, data=json.dumps(body).encode())
+            if k >= first_action:
+                t += lag_ns
+                writer.add_message(commands, log_time=t, publish_time=t, data=json.dumps({"dx": k}).encode())
+        writer.finish()
+
+
+def test_actions_logged_just_after_their_images_keep_every_frame(tmp_path: Path) -> None:
+    path = tmp_path / "lag.mcap"
+    _lagging_actions_file(path, 12, 1_000_000)
+    report = import_mcap([path], tmp_path / "ds", image_topic="/cam", action_topic="/command", progress=False)
+    assert report.frames == 12 and report.dropped == {} and "not taken" not in report.summary()
+    actions = read_columns(open_layout(tmp_path / "ds"), ["action"])["action"]
+    np.testing.assert_array_equal(actions[:, 0], np.arange(12))  # each frame with its own action
+    _assert_frames(tmp_path / "ds", list(range(12)))
+
+
+def test_images_before_the_first_action_are_named_in_the_summary(tmp_path: Path) -> None:
+    path = tmp_path / "late.mcap"
+    _lagging_actions_file(path, 8, 1_000_000, first_action=3)
+    report = import_mcap([path], tmp_path / "ds", image_topic="/cam", action_topic="/command", progress=False)
+    assert report.frames == 5 and report.dropped == {"before the first action or state message": 3}
+    assert "images not taken as frames: 3 before the first action" in report.summary()
+    _assert_frames(tmp_path / "ds", list(range(3, 8)))

@@ -4,7 +4,9 @@ Each file is one episode, or several when it carries the `ghvae.episodes` metada
 Frames are resampled at the chosen rate (default: the image topic's median rate): frame k is at
 t0 + k / fps and takes the image logged nearest to that time; action k (and state k) is the last
 message logged at or before frame k's time (zero-order hold: the command in force when the frame was
-taken). t0 is the first image, or the first moment both an image and an action exist. Without an action
+taken). t0 is the first image, or the first moment both an image and an action exist; frame times run
+to half an image interval past the last image (so actions logged just after their images keep the last
+frame). Images no frame takes are counted, with the reason, in the import summary. Without an action
 topic the dataset is action-free.
 """
 
@@ -45,13 +47,18 @@ class ImportReport:
     image_key: str
     action_dim: int
     files: list[str] = field(default_factory=list)
+    dropped: dict[str, int] = field(default_factory=dict)  # why -> images that became no frame
 
     def summary(self) -> str:
         actions = f"actions of width {self.action_dim}" if self.action_dim else "no actions"
-        return (
+        text = (
             f"imported {self.episodes} episodes ({self.frames} frames at {self.fps:g} fps, {self.image_key}, "
             f"{actions}) from {len(self.files)} MCAP files into {self.root}"
         )
+        if self.dropped:
+            reasons = ", ".join(f"{n} {why}" for why, n in self.dropped.items())
+            text += f"; images not taken as frames: {reasons}"
+        return text
 
 
 def camera_name_for(topic: str) -> str:
@@ -156,6 +163,7 @@ def import_mcap(
     rate = fps
     shape = None
     gaps = 0
+    dropped = {"before the first action or state message": 0, "between frame times (resampled)": 0}
     for path in files:
         image_times, images = [], []
         for t, schema, message in iter_decoded(path, image_topic):
@@ -179,19 +187,28 @@ def import_mcap(
         states = _read_vectors(path, state_topic, state_fields) if state_topic else None
         ranges = _episode_ranges(path) or [(int(image_times_arr[0]), int(image_times_arr[-1]))]
         for lo, hi in ranges:
-            inside = image_times_arr[(image_times_arr >= lo) & (image_times_arr <= hi)]
+            first = int(np.searchsorted(image_times_arr, lo, side="left"))
+            inside = image_times_arr[first : int(np.searchsorted(image_times_arr, hi, side="right"))]
             if not len(inside):
                 raise DataError(f"{path}: no {image_topic} image in the episode logged from {lo} to {hi} ns")
             start = int(inside[0])
             for extra in (actions, states):
                 if extra is not None:
                     start = max(start, int(extra[0][0]))
-            if start > hi:
+            if start > inside[-1]:
                 raise DataError(
                     f"{path}: no time in [{lo}, {hi}] ns has an image and an action yet; check the topics"
                 )
-            at, picks = _resample(image_times_arr, start, hi, rate)
+            # Frame times may run up to half an image interval past the last image: that image is still
+            # the nearest, so actions logged just after their images do not cost the last frame.
+            half = int(np.median(np.diff(inside)) // 2) if len(inside) > 1 else 0
+            at, local = _resample(inside, start, int(inside[-1]) + max(half - 1, 0), rate)
+            picks = first + local
             gaps += int(np.sum(np.abs(image_times_arr[picks] - at) > 1e9 / rate))
+            unpicked = inside[np.setdiff1d(np.arange(len(inside)), local)]
+            early = int(np.sum(unpicked < start))
+            dropped["before the first action or state message"] += early
+            dropped["between frame times (resampled)"] += len(unpicked) - early
             episode = {
                 "frames": np.stack([images[i] for i in picks]),
                 "times": image_times_arr[picks],
@@ -294,4 +311,5 @@ def import_mcap(
         image_key=image_key,
         action_dim=action_dim,
         files=[str(f) for f in files],
+        dropped={why: n for why, n in dropped.items() if n},
     )
