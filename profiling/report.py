@@ -379,13 +379,14 @@ def format_breakdown(rows: list[Row]) -> str:
             cells = " ".join(_cell(p.breakdown[c], scale, 7) for c in categories)
             lines.append(
                 f"{row.modules:>2} {name:<13} {_cell(p.peak_bytes, scale, 8)} "
-                f"{saved if saved is None else f'{saved:.1f}':>7} {cells}  {p.peak_phase} ({p.peak_op})"
+                f"{'–' if saved is None else f'{saved:.1f}':>7} {cells}  {p.peak_phase} ({p.peak_op})"
                 + (f"; also {', '.join(same)}" if same else "")
             )
     lines.append("")
     lines.append(
-        "A peak in the forward pass holds the previous step's gradients (stage_step frees them only after "
-        "the forward) and every activation saved for backward; a peak in backward holds the new gradients "
+        "A peak in the forward pass holds no gradients (stage_step sets them to None before the forward, "
+        "so the previous step's are freed) but every activation saved for backward so far; a peak in "
+        "backward holds the new gradients "
         "as they accumulate and, with checkpointing, the recomputed activations of one checkpointed "
         "decoder; a peak in the optimizer step holds its temporaries (foreach AdamW on CUDA: one more copy "
         "of the trainable parameters)."

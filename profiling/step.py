@@ -4,9 +4,9 @@ The stage is built the way `ghvae.train.prepare_stage_model` builds it (the same
 same order: `set_greedy_stage` / `set_end_to_end`, `drop_unused`, `cast_frozen`), minus loading `init`:
 the weights' values do not change memory, and `estimate` has no values at all. The optimizer is the
 AdamW that `ghvae.train` makes. The profiled step is a steady-state one: in training every step after
-the first starts with Adam's `exp_avg`/`exp_avg_sq` and the previous step's gradients alive
-(`stage_step` frees gradients only after the forward pass), which a first step lacks; a warm-up
-creates them first (see `profile_step`).
+the first starts with Adam's `exp_avg`/`exp_avg_sq` and the previous step's gradients alive, which a
+first step lacks; a warm-up creates them first (see `profile_step`). `stage_step` frees those gradients
+before its forward pass, so they count towards no peak, but Adam's state counts towards every one.
 
 `estimate` runs it under `FakeTensorMode` (shapes, dtypes and devices without memory), so a 28 GB
 configuration is profiled without allocating it; `measure` runs the same on real tensors, counted by

@@ -233,3 +233,33 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
     assert rows[1]["estimate_gb"] == profile_step(stage_two, "greedy", conditions).peak_bytes / 1e9
     assert main(["memory", str(run)]) == 0
     assert "est/meas" in capsys.readouterr().out
+
+
+def test_the_printed_explanation_of_a_forward_peak_matches_what_stage_step_does() -> None:
+    from ghvae.train import stage_step
+    from profiling.report import format_breakdown
+    from profiling.step import VARIANTS, build_stage, make_batch
+
+    config = load_model_config("tiny", num_modules=2)
+    torch.manual_seed(0)
+    model, params, _ = build_stage(config, VARIANTS["greedy"])
+    optimizer = torch.optim.AdamW(params, lr=1e-3)
+    batch = make_batch(config, TINY, 0)
+    stage_step(model, optimizer, params, batch, context=TINY.context)
+    assert all(p.grad is not None for p in params)  # what every later step starts with
+    alive_at_forward = []
+    loss = model.loss
+
+    def watched(*args, **kwargs):
+        alive_at_forward.append(sum(p.grad is not None for p in params))
+        return loss(*args, **kwargs)
+
+    model.loss = watched
+    stage_step(model, optimizer, params, batch, context=TINY.context)
+    assert alive_at_forward == [0]  # stage_step frees the gradients before the forward
+    rows = build_rows({2: config}, ["greedy"], TINY)
+    profile = rows[0].profiles["greedy"]
+    assert profile.peak_phase == "forward" and profile.breakdown["gradients"] == 0
+    text = format_breakdown(rows)
+    assert "A peak in the forward pass holds no gradients (stage_step sets them to None before" in text
+    assert "only after the forward" not in text
