@@ -53,11 +53,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=resume_command)
 
     p = subparsers.add_parser(
-        "finetune", help="add end-to-end fine-tuning after the greedy stages of a run, and run it"
+        "finetune",
+        help="add end-to-end fine-tuning after the greedy stages of a run, and run it (again with other "
+        "settings: each is its own job)",
     )
     p.add_argument("run")
     p.add_argument("--steps", type=int, required=True)
-    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--lr", type=float, default=None, help="default: the plan's fine-tuning lr, else 1e-4")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the plan's, else 8")
+    p.add_argument("--lr-schedule", choices=["constant", "cosine"], default=None)
     p.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS)
     p.add_argument("--detach", action="store_true")
     p.set_defaults(func=finetune_command)
@@ -111,10 +115,12 @@ def resume_command(args: argparse.Namespace) -> int:
 
 
 def finetune_command(args: argparse.Namespace) -> int:
-    from orchestrator.scheduler import add_finetune
+    from orchestrator.finetune import add_finetune
     from orchestrator.store import Store
 
-    add_finetune(Store(args.runs_dir), args.run, args.steps, args.lr)
+    changes = {"steps": args.steps, "lr": args.lr, "batch_size": args.batch_size}
+    job_id = add_finetune(Store(args.runs_dir), args.run, changes | {"lr_schedule": args.lr_schedule})
+    print(f"{args.run}: added {job_id} (from the greedy stages' model)", file=sys.stderr)
     return _start(args, [args.run])
 
 

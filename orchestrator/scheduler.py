@@ -21,7 +21,7 @@ from ghvae.errors import GhvaeError
 from ghvae.fileio import atomic_write_json
 from orchestrator.backends import Backend, Handle, job_argv, make_backend
 from orchestrator.jobs import Job, expand, final_job, resolve
-from orchestrator.plan import FinetuneSpec, Plan, load_plan, validate_plan_mapping
+from orchestrator.plan import Plan, load_plan, validate_plan_mapping
 from orchestrator.store import Store, _alive
 from orchestrator.worker import EXIT_CANCELLED, EXIT_INVALID_INPUT
 
@@ -105,23 +105,6 @@ def run_plan(store: Store, run_id: str) -> Plan:
 
     data = next(d for o, d in sweep_members(raw) if o == overrides)
     return validate_plan_mapping(data, run["plan_path"])
-
-
-def add_finetune(store: Store, run_id: str, steps: int, lr: float | None) -> None:
-    """Append end-to-end fine-tuning after the greedy stages of a run (and point run.json at it)."""
-    plan = run_plan(store, run_id)
-    if any(j["id"] == "finetune" for j in store.jobs(run_id)):
-        raise GhvaeError(f"run {run_id} already has a fine-tuning job; `ghvae resume {run_id}` continues it")
-    fields = {"steps": steps} | ({"lr": lr} if lr is not None else {})
-    plan.finetune = FinetuneSpec(**fields)
-    jobs = [j for j in expand(plan) if j.id == "finetune"]
-    store.add_jobs(run_id, _job_rows(jobs, store.runs_dir, plan.resources.retries))
-    run_json = store.runs_dir / run_id / "run.json"
-    info = json.loads(run_json.read_text())
-    info["final_model"] = str((work_dir(store.runs_dir, jobs[0].key) / "model").resolve())
-    info["jobs"]["finetune"] = str(work_dir(store.runs_dir, jobs[0].key).resolve())
-    atomic_write_json(run_json, info)
-    store.set_run(run_id, state="pending", ended=None)
 
 
 def reset_for_resume(store: Store, run_id: str) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -80,3 +81,48 @@ def test_the_report_written_by_the_runs_last_job_says_every_job_is_done(tmp_path
         store.set_job(run_id, job["id"], state="running" if job["kind"] == "report" else "done")
     text = build_report(run_id, runs).read_text()  # what the report job itself writes
     assert "State: every job done (4 of 4)" in text and "running" not in text
+
+
+def finished(runs: Path, run_id: str) -> Store:
+    store = Store(runs)
+    for job in store.jobs(run_id):
+        store.set_job(run_id, job["id"], state="done")
+    store.set_run(run_id, state="done")
+    return store
+
+
+def test_finetune_again_after_a_finished_fine_tuning_adds_a_job_keyed_by_its_settings(tmp_path: Path) -> None:
+    from ghvae.errors import GhvaeError
+    from orchestrator.finetune import add_finetune
+
+    runs = tmp_path / "runs"
+    plan = TINY | {"finetune": {"steps": 50, "lr": 3e-4, "lr_schedule": "cosine"}}
+    [run_id] = create_runs(write(tmp_path, plan), runs)
+    store = finished(runs, run_id)
+    with pytest.raises(GhvaeError, match=r"already fine-tuned with these settings \(job finetune, done"):
+        add_finetune(store, run_id, {"steps": 50})  # what the plan already did
+    assert add_finetune(store, run_id, {"steps": 20}) == "finetune-2"
+    jobs = {j["id"]: j for j in store.jobs(run_id)}
+    new, old = jobs["finetune-2"], jobs["finetune"]
+    assert new["state"] == "pending" and new["deps"] == old["deps"] == ["train-2"]
+    assert new["key"] != old["key"] and new["spec"]["steps"] == 20
+    assert new["spec"]["lr"] == 3e-4 and new["spec"]["lr_schedule"] == "cosine"  # the plan's recipe
+    assert jobs["report"]["state"] == "pending" and "finetune-2" in jobs["report"]["deps"]
+    assert store.run(run_id)["state"] == "pending"
+    info = json.loads((runs / run_id / "run.json").read_text())
+    assert info["final_model"] == str(Path(new["work_dir"]).resolve() / "model")
+    with pytest.raises(GhvaeError, match=rf"finetune-2, pending\); `ghvae resume {run_id}` continues it"):
+        add_finetune(store, run_id, {"steps": 20})
+    assert add_finetune(store, run_id, {"steps": 20, "lr": 1e-3}) == "finetune-3"
+
+
+def test_the_finetune_command_refuses_an_identical_request_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    runs = tmp_path / "runs"
+    [run_id] = create_runs(write(tmp_path, TINY | {"finetune": {"steps": 5}}), runs)
+    finished(runs, run_id)
+    assert main(["finetune", run_id, "--steps", "5", "--runs-dir", str(runs)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "ask for other settings" in err
+    assert [j["id"] for j in Store(runs).jobs(run_id)].count("finetune") == 1
