@@ -24,6 +24,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--detach", action="store_true", help="return at once; the scheduler runs in the background"
     )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="validate, list the jobs (dependencies, reuse by key) and each stage's memory estimate; write nothing",
+    )
     p.set_defaults(func=submit_command)
 
     p = subparsers.add_parser("status", help="a table of runs, or of one run's jobs")
@@ -98,6 +103,11 @@ def _start(
 
 
 def submit_command(args: argparse.Namespace) -> int:
+    if args.dry_run:
+        from ghvae_cli.dry_run import describe
+
+        print(describe(args.plan, args.runs_dir))
+        return 0
     from orchestrator.scheduler import create_runs
 
     run_ids = create_runs(args.plan, args.runs_dir, args.backend)

@@ -287,4 +287,22 @@ def model_config(plan: Plan) -> Any:
         overrides["prior"] = plan.model.prior
     if not plan.model.action_conditioned:
         overrides["action_dim"] = 0
+    elif (width := _dataset_action_width(plan.dataset)) is not None:
+        explicit = overrides.setdefault("action_dim", width)
+        if explicit != width:
+            raise GhvaeError(
+                f"overrides.action_dim is {explicit} but the actions ({plan.dataset.action_key}) of "
+                f"{plan.dataset.root or plan.dataset.repo_id} are {width} wide; drop the override (the "
+                f"width comes from the data) or set it to {width}"
+            )
     return load_model_config(plan.model.preset, overrides, num_modules=plan.model.modules)
+
+
+def _dataset_action_width(d: DatasetSpec) -> int | None:
+    """The action width of a dataset on disk: the model's action_dim unless the plan says otherwise."""
+    location = d.root or d.repo_id
+    if location is None or d.action_key is None:
+        return None
+    from ghvae.data.lerobot_io import action_width
+
+    return action_width(location, d.action_key)

@@ -40,3 +40,36 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("tiny") / "model"
     save_checkpoint(path, model, {"stage": 1, "context": 2})
     return path
+
+
+@pytest.fixture(scope="session")
+def foreign_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Someone else's LeRobot dataset: 7-D actions, two PNG cameras, 15 fps, written by lerobot itself."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path_factory.mktemp("foreign") / "arm7"
+    image = {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]}
+    features = {
+        "observation.images.wrist": image,
+        "observation.images.top": image,
+        "action": {"dtype": "float32", "shape": (7,), "names": [f"joint_{i}" for i in range(7)]},
+    }
+    dataset = LeRobotDataset.create(
+        "someone/arm7", fps=15, features=features, root=root, video_backend="pyav"
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        for t in range(12):
+            frame = np.full((32, 32, 3), 10 * t, np.uint8)
+            dataset.add_frame(
+                {
+                    "observation.images.wrist": frame,
+                    "observation.images.top": 255 - frame,
+                    "action": rng.normal(size=7).astype(np.float32),
+                    "task": "reach",
+                }
+            )
+        dataset.save_episode()
+    dataset.finalize()
+    return root

@@ -126,3 +126,44 @@ def test_the_finetune_command_refuses_an_identical_request_in_one_line(
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "ask for other settings" in err
     assert [j["id"] for j in Store(runs).jobs(run_id)].count("finetune") == 1
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("plan", sorted((REPO / "jobs").glob("*.yaml")), ids=lambda p: p.name)
+def test_dry_run_lists_every_plans_jobs_and_stage_estimates_and_writes_nothing(
+    plan: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from orchestrator.jobs import expand
+    from orchestrator.plan import load_plan
+
+    runs = tmp_path / "runs"
+    assert main(["submit", str(plan), "--dry-run", "--runs-dir", str(runs)]) == 0
+    out = capsys.readouterr().out
+    assert not runs.exists()
+    _, members = load_plan(plan)
+    for _, member in members:
+        for job in expand(member):
+            assert f"  {job.id} " in out
+    stages = [line for line in out.splitlines() if line.split()[1:2] in (["train"], ["finetune"])]
+    assert stages and all("peak memory ~" in line and " GB (batch " in line for line in stages)
+
+
+def test_dry_run_says_which_jobs_a_runs_directory_already_holds(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from orchestrator.jobs import expand
+    from orchestrator.plan import load_plan
+    from orchestrator.scheduler import work_dir
+
+    runs, path = tmp_path / "runs", write(tmp_path, TINY)
+    _, [(_, plan)] = load_plan(path)
+    prepare = next(j for j in expand(plan) if j.id == "prepare")
+    work_dir(runs, prepare.key).mkdir(parents=True)
+    (work_dir(runs, prepare.key) / "result.json").write_text("{}")
+    assert main(["submit", str(path), "--dry-run", "--runs-dir", str(runs)]) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines() if line.startswith("  ")}
+    assert "reused (done in" in lines["prepare"] and lines["train-1"].endswith("(batch 4, cpu)")
+    assert "after prepare, train-1, cache-1" in lines["train-2"] and "new" in lines["train-2"]
+    assert sorted(p.name for p in runs.iterdir()) == ["work"]  # no state.sqlite

@@ -131,6 +131,19 @@ def resolve_root(source: str | Path) -> Path:
     )
 
 
+def action_width(source: str | Path, key: str) -> int | None:
+    """The width of feature `key` of a dataset on this machine; None when the dataset or key is not
+    there (yet: a plan may collect it)."""
+    try:
+        info = json.loads((resolve_root(source) / "meta" / "info.json").read_text())
+    except (DataError, json.JSONDecodeError, OSError):
+        return None
+    feature = info.get("features", {}).get(key)
+    if feature is None:
+        return None
+    return int(np.prod(feature.get("shape") or [1]))
+
+
 def _episode_columns(files: list[Path]) -> pa.Table:
     wanted = None
     tables = []
