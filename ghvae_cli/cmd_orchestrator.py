@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from orchestrator.scheduler import Scheduler
@@ -26,6 +26,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS)
     p.add_argument(
         "--detach", action="store_true", help="return at once; the scheduler runs in the background"
+    )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="validate, list the jobs (dependencies, reuse by key) and each stage's memory estimate; write nothing",
     )
     p.set_defaults(func=submit_command)
 
@@ -56,11 +61,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=resume_command)
 
     p = subparsers.add_parser(
-        "finetune", help="add end-to-end fine-tuning after the greedy stages of a run, and run it"
+        "finetune",
+        help="add end-to-end fine-tuning after the greedy stages of a run, and run it (again with other "
+        "settings: each is its own job)",
     )
     p.add_argument("run")
     p.add_argument("--steps", type=int, required=True)
-    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--lr", type=float, default=None, help="default: the plan's fine-tuning lr, else 1e-4")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the plan's, else 8")
+    p.add_argument("--lr-schedule", choices=["constant", "cosine"], default=None)
     p.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS)
     p.add_argument("--detach", action="store_true")
     p.set_defaults(func=finetune_command)
@@ -110,6 +119,11 @@ def _exit_code(scheduler: Scheduler) -> int:
 
 
 def submit_command(args: argparse.Namespace) -> int:
+    if args.dry_run:
+        from ghvae_cli.dry_run import describe
+
+        print(describe(args.plan, args.runs_dir))
+        return 0
     from orchestrator.scheduler import create_runs
 
     run_ids = create_runs(args.plan, args.runs_dir, args.backend, args.address)
@@ -127,10 +141,12 @@ def resume_command(args: argparse.Namespace) -> int:
 
 
 def finetune_command(args: argparse.Namespace) -> int:
-    from orchestrator.scheduler import add_finetune
+    from orchestrator.finetune import add_finetune
     from orchestrator.store import Store
 
-    add_finetune(Store(args.runs_dir), args.run, args.steps, args.lr)
+    changes = {"steps": args.steps, "lr": args.lr, "batch_size": args.batch_size}
+    job_id = add_finetune(Store(args.runs_dir), args.run, changes | {"lr_schedule": args.lr_schedule})
+    print(f"{args.run}: added {job_id} (from the greedy stages' model)", file=sys.stderr)
     return _start(args, [args.run])
 
 
@@ -218,11 +234,10 @@ def status_command(args: argparse.Namespace) -> int:
         return 0
     print(f"{args.run}: {run['state']}")
     _table(
-        ["job", "kind", "module", "state", "attempts", "duration", "peak memory", "last loss"],
+        ["job", "module", "state", "tries", "time", "peak memory", "last loss"],  # kind: in --json
         [
             [
                 r["id"],
-                r["kind"],
                 r["module"] or "",
                 r["state"] + (" (reused)" if r["reused"] else ""),
                 r["attempts"],
@@ -268,11 +283,21 @@ def logs_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _table(header: list[str], rows: list[list]) -> None:
+def _table(header: list[str], rows: list[list], console: Any = None) -> None:
+    """A rich table that never cuts a word short: the first column (the id a user types next) never wraps,
+    the others wrap only between words, so a narrow terminal shows every job name and number whole."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(*header)
-    for row in rows:
-        table.add_row(*(str(c) for c in row))
-    Console().print(table)
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    cells = [[str(c) for c in row] for row in rows]
+    for i, name in enumerate(header):
+        column = [name, *(row[i] for row in cells)]
+        if i == 0:
+            table.add_column(name, no_wrap=True, min_width=max(len(c) for c in column))
+        else:
+            table.add_column(name, min_width=max(len(w) for c in column for w in c.split() or [""]))
+    for row in cells:
+        table.add_row(*row)
+    (console or Console()).print(table)
