@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from ghvae.errors import GhvaeError
 from orchestrator.store import Store, job_result
 from profiling.sources import estimate_stage, find_stages
 
@@ -84,9 +85,11 @@ def tables(store: Store, name: str) -> str:
     for run in sweep:
         member = _member(json.loads(run["overrides"] or "{}"))
         jobs = {j["id"]: j for j in store.jobs(run["id"])}
-        estimated = {
-            r.directory.name: estimate_stage(r).peak_bytes for r in find_stages(store.runs_dir / run["id"])
-        }
+        try:
+            stages = find_stages(store.runs_dir / run["id"])
+        except GhvaeError:  # a member cancelled before any stage finished
+            continue
+        estimated = {r.directory.name: estimate_stage(r).peak_bytes for r in stages}
         for job_id, job in jobs.items():
             if job["kind"] == "eval-video":
                 trained = jobs[job["deps"][0]]
