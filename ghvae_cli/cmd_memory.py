@@ -199,7 +199,8 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
 def plan_target(path: Path) -> Any:
     """What `ghvae memory PLAN` profiles: the model and conditions of the plan's last training stage, as
     the orchestrator's jobs for the plan (`orchestrator.jobs.expand`) train it. A sweep's base plan
-    (without its members' overrides) is profiled; every member is validated first, as `ghvae submit` does.
+    (without its members' overrides) is profiled; every member is validated first, as `ghvae submit` does,
+    except against the disk: a paper plan is sized on a machine without its dataset.
     """
     from ghvae.config import ModelConfig
     from orchestrator.jobs import expand
@@ -207,7 +208,7 @@ def plan_target(path: Path) -> Any:
     from profiling.sources import PlanTarget
     from profiling.step import Conditions
 
-    raw, _ = load_plan(path)
+    raw, _ = load_plan(path, on_disk=False)
     plan = validate_plan_mapping({k: v for k, v in raw.items() if k != "sweep"}, str(path))
     stage = [job for job in expand(plan) if job.kind == "train"][-1].spec
     model = ModelConfig.from_dict(stage["model"])

@@ -391,8 +391,13 @@ def _single_line(text: str) -> str:
     return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
-def load_plan(path: Path) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Plan]]]:
-    """The raw mapping and its validated sweep members; every member is checked before anything runs."""
+def load_plan(
+    path: Path, *, on_disk: bool = True
+) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Plan]]]:
+    """The raw mapping and its validated sweep members; every member is checked before anything runs.
+
+    `on_disk=False` skips the checks against the dataset and tasks on disk, for commands that only read
+    the plan (`ghvae memory PLAN` sizes a paper plan on a machine without its dataset)."""
     path = Path(path)
     if not path.is_file():
         raise PlanError(f"{path}: no such plan file")
@@ -417,7 +422,8 @@ def load_plan(path: Path) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Pl
     for overrides, data in sweep_members(raw, str(path)):
         label = f"{path} (sweep member {overrides})" if overrides else str(path)
         plan = validate_plan_mapping(data, label)
-        check_against_dataset(plan, label)
+        if on_disk:
+            check_against_dataset(plan, label)
         members.append((overrides, plan))
     return raw, members
 

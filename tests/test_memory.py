@@ -282,7 +282,7 @@ def test_memory_plan_profiles_what_the_orchestrator_trains(plan: Path) -> None:
     from orchestrator.jobs import expand
     from orchestrator.plan import load_plan, validate_plan_mapping
 
-    raw, _ = load_plan(plan)
+    raw, _ = load_plan(plan, on_disk=False)
     base = validate_plan_mapping({k: v for k, v in raw.items() if k != "sweep"}, str(plan))
     trained = [job.spec for job in expand(base) if job.kind == "train"]
     target = plan_target(plan)
