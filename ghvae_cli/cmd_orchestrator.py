@@ -122,8 +122,9 @@ def submit_command(args: argparse.Namespace) -> int:
     if args.dry_run:
         from ghvae_cli.dry_run import describe
 
-        print(describe(args.plan, args.runs_dir))
-        return 0
+        text, refused = describe(args.plan, args.runs_dir)
+        print(text)
+        return 2 if refused else 0
     from orchestrator.scheduler import create_runs
 
     run_ids = create_runs(args.plan, args.runs_dir, args.backend, args.address)

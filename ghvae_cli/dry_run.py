@@ -46,12 +46,22 @@ def stage_estimate(spec: dict[str, Any], device: str) -> float:
     return profile_step(ModelConfig.from_dict(spec["model"]), variant, conditions, "estimate").peak_bytes
 
 
-def describe(plan_path: Path, runs_dir: Path) -> str:
+def describe(plan_path: Path, runs_dir: Path) -> tuple[str, bool]:
+    """The dry run's text, and whether `ghvae submit` would refuse the plan on this machine (its dataset
+    or tasks are not here: the jobs and estimates are still listed, for sizing a plan before its data)."""
     from orchestrator.jobs import expand
-    from orchestrator.plan import load_plan
+    from orchestrator.plan import PlanError, check_against_dataset, load_plan
     from orchestrator.scheduler import work_dir
 
-    _, members = load_plan(plan_path)
+    _, members = load_plan(plan_path, on_disk=False)
+    refusals = []
+    for overrides, plan in members:
+        try:
+            check_against_dataset(
+                plan, f"{plan_path} (sweep member {overrides})" if overrides else str(plan_path)
+            )
+        except PlanError as error:
+            refusals.append(str(error))
     estimates: dict[str, float] = {}  # by job key: sweep members share stages
     lines = [f"{plan_path}: valid; {len(members)} run(s) would be created (dry run: nothing written)"]
     for overrides, plan in members:
@@ -70,4 +80,5 @@ def describe(plan_path: Path, runs_dir: Path) -> str:
             lines.append(text)
         if plan.report:
             lines.append(f"  {'report':<24} {'report':<10} after every job above")
-    return "\n".join(lines)
+    lines += [f"on this machine `ghvae submit` would refuse it: {message}" for message in refusals]
+    return "\n".join(lines), bool(refusals)

@@ -139,10 +139,12 @@ def test_dry_run_lists_every_plans_jobs_and_stage_estimates_and_writes_nothing(
     from orchestrator.plan import load_plan
 
     runs = tmp_path / "runs"
-    assert main(["submit", str(plan), "--dry-run", "--runs-dir", str(runs)]) == 0
+    code = main(["submit", str(plan), "--dry-run", "--runs-dir", str(runs)])
     out = capsys.readouterr().out
     assert not runs.exists()
-    _, members = load_plan(plan)
+    # a paper plan whose dataset is not on this machine is still listed, and said to be refused here
+    assert code == 0 or (code == 2 and "would refuse it: " in out and "holds no LeRobot dataset" in out)
+    _, members = load_plan(plan, on_disk=False)
     for _, member in members:
         for job in expand(member):
             assert f"  {job.id} " in out
