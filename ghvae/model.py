@@ -21,7 +21,7 @@ from ghvae.actions import ActionNormalization
 from ghvae.config import ModelConfig, ModuleSpec
 from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
-from ghvae.precision import autocast
+from ghvae.precision import predicts_in_autocast
 
 MASK_BIAS = 3.0  # a FrameHead's mask starts at sigmoid(3) = 0.95: a new model first copies its input
 
@@ -416,6 +416,7 @@ class GHVAE(nn.Module):
 
     # -- prediction (metrics and planning) ----------------------------------------------------------
     @torch.no_grad()
+    @predicts_in_autocast
     def predict(
         self,
         context: torch.Tensor,
@@ -431,18 +432,6 @@ class GHVAE(nn.Module):
         Autoregressive in pixel space: each predicted frame is re-encoded as the next input. The prior's
         state is warmed up over the context with `context_actions` [B, C-1, A] (zeros: the robot held still).
         """
-        with autocast(context.device):
-            return self._predict(context, actions, num_samples, horizon, context_actions, generator).float()
-
-    def _predict(
-        self,
-        context: torch.Tensor,
-        actions: torch.Tensor | None,
-        num_samples: int,
-        horizon: int | None,
-        context_actions: torch.Tensor | None,
-        generator: torch.Generator | None,
-    ) -> torch.Tensor:
         batch, num_context = context.shape[:2]
         steps = actions.shape[1] if actions is not None else horizon
         if steps is None:

@@ -9,7 +9,9 @@ emulated and slower, so fp32 stays. `GHVAE_PRECISION=fp32` forces fp32 everywher
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
+from collections.abc import Callable
 
 import torch
 
@@ -40,3 +42,14 @@ def autocast(device: torch.device | str) -> contextlib.AbstractContextManager:
     dtype = autocast_dtype(device)
     device = torch.device(device)
     return torch.autocast(device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+
+
+def predicts_in_autocast(predict: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
+    """A model's `predict(self, context, ...)` run under its context's device precision, returned in fp32."""
+
+    @functools.wraps(predict)
+    def wrapped(self: object, context: torch.Tensor, *args: object, **kwargs: object) -> torch.Tensor:
+        with autocast(context.device):
+            return predict(self, context, *args, **kwargs).float()
+
+    return wrapped

@@ -18,7 +18,7 @@ from ghvae.config import ModelConfig
 from ghvae.distributions import Gaussian, reconstruction_nll
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 from ghvae.model import LossOutput, StepOptions
-from ghvae.precision import autocast
+from ghvae.precision import predicts_in_autocast
 
 
 @dataclass(frozen=True)
@@ -151,6 +151,7 @@ class SVGPrime(nn.Module):
         return LossOutput(loss, recon_t.mean().detach(), kl_t.mean().detach(), torch.stack(mse).mean())
 
     @torch.no_grad()
+    @predicts_in_autocast
     def predict(
         self,
         context: torch.Tensor,
@@ -162,18 +163,6 @@ class SVGPrime(nn.Module):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Same contract as GHVAE.predict: [B, C, 3, H, W], [B, T, A] -> [B, S, T, 3, H, W]."""
-        with autocast(context.device):
-            return self._predict(context, actions, num_samples, horizon, context_actions, generator).float()
-
-    def _predict(
-        self,
-        context: torch.Tensor,
-        actions: torch.Tensor | None,
-        num_samples: int,
-        horizon: int | None,
-        context_actions: torch.Tensor | None,
-        generator: torch.Generator | None,
-    ) -> torch.Tensor:
         batch, num_context = context.shape[:2]
         steps = actions.shape[1] if actions is not None else horizon
         if steps is None:
