@@ -56,10 +56,18 @@ def ghvae(*args: str) -> list[str]:
 
 
 def final_model_digest(runs: Path, run_id: str) -> dict[str, str]:
+    """SHA-256 of every file of the run's final model; the manifest's is taken without its `written_at`
+    time, the one field two identical trainings cannot share."""
     final = Path(json.loads((runs / run_id / "run.json").read_text())["final_model"])
-    return {
-        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(final.iterdir()) if p.is_file()
-    }
+    digest = {}
+    for path in sorted(p for p in final.iterdir() if p.is_file()):
+        data = path.read_bytes()
+        if path.name == "manifest.json":
+            manifest = json.loads(data)
+            manifest.pop("written_at", None)
+            data = json.dumps(manifest, sort_keys=True).encode()
+        digest[path.name] = hashlib.sha256(data).hexdigest()
+    return digest
 
 
 def submit(plan: Path, runs: Path) -> subprocess.Popen:

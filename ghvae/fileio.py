@@ -46,13 +46,19 @@ def atomic_write_json(path: Path, data: Any) -> None:
 
 
 def atomic_directory(path: Path, write: Callable[[Path], None]) -> None:
-    """Fill a fresh temporary directory with `write(tmp_dir)`, then rename it to `path` (which must not exist)."""
+    """Fill a fresh temporary directory with `write(tmp_dir)`, then rename it to `path` (which must not exist).
+
+    Its files get the mode a plain `open` gives (writers such as safetensors' `save_file` create 0600)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
-        os.chmod(tmp, 0o777 & ~umask())  # as mkdir would make it, not mkdtemp's private 0700
+        mask = umask()
+        os.chmod(tmp, 0o777 & ~mask)  # as mkdir would make it, not mkdtemp's private 0700
         write(tmp)
+        for file in tmp.rglob("*"):
+            if file.is_file() and not file.is_symlink():
+                os.chmod(file, 0o666 & ~mask)
         os.replace(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

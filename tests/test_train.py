@@ -190,16 +190,21 @@ def test_ddp_two_processes_keep_identical_replicas(tmp_path: Path, synthetic_dat
 def test_atomic_writes_get_the_mode_of_a_plain_file(tmp_path: Path) -> None:
     import os
 
+    from safetensors.torch import save_file
+
     from ghvae.fileio import atomic_directory, atomic_write_text
 
     old = os.umask(0o022)
     try:
         atomic_write_text(tmp_path / "a.txt", "x")
         atomic_directory(tmp_path / "d", lambda d: (d / "f").write_text("y"))
+        atomic_directory(tmp_path / "w", lambda d: save_file({"x": torch.zeros(2)}, str(d / "x.safetensors")))
         os.umask(0o077)
         atomic_write_text(tmp_path / "private.txt", "x")
     finally:
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+    assert (tmp_path / "d/f").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "w/x.safetensors").stat().st_mode & 0o777 == 0o644  # save_file alone makes 0600
     assert (tmp_path / "private.txt").stat().st_mode & 0o777 == 0o600
