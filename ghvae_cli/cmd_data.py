@@ -41,7 +41,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "or a gymnasium id ('module:EnvId' imports module first)",
     )
     c.add_argument("--episodes", type=int, required=True)
-    c.add_argument("--steps", type=int, default=20, help="actions per episode (default 20, as in the paper)")
+    c.add_argument(
+        "--steps",
+        type=int,
+        help="actions per episode (default: 20 for explore, as in the paper; 12 for goal, the length the "
+        "planning references were calibrated on)",
+    )
     c.add_argument("--workers", type=int, default=1, help="simulation processes (one each)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument(
@@ -49,6 +54,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=("explore", "goal"),
         default="explore",
         help="explore: biased random interaction; goal: scripted object moves (planning tasks)",
+    )
+    c.add_argument(
+        "--action-stats",
+        help="goal: record this dataset's action statistics for planning (default: the explore policy's, "
+        "as the README's references used)",
     )
     c.add_argument("--resolution", type=int, default=64)
     c.add_argument("--camera", default=None, help="camera name (default: the environment's)")
@@ -123,8 +133,18 @@ def collect_command(args: argparse.Namespace) -> int:
         resolution=args.resolution,
         env_kwargs=kwargs,
         progress=not args.quiet,
+        action_stats=args.action_stats,
     )
     print(report.summary())
+    if args.policy == "goal":
+        from ghvae.data.calibration import read_calibration
+
+        record = read_calibration(args.out)
+        if record is not None:
+            print(
+                f"planning calibration recorded in {args.out}/meta/ghvae.json: max_steps {record['max_steps']}, "
+                f"actions from {record['action_stats']['source']} (`ghvae eval plan` uses them by default)"
+            )
     return 0
 
 

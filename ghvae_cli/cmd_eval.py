@@ -41,7 +41,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     plan.add_argument("--iterations", type=int, help="CEM rounds per re-plan (default 3)")
     plan.add_argument("--elites", type=int, help="CEM elites (default 14)")
-    plan.add_argument("--max-steps", type=int, default=50, help="actions per trial (default 50)")
+    plan.add_argument(
+        "--max-steps",
+        type=int,
+        help="actions per trial (default: the task set's calibration, 20; 50 for task sets without one)",
+    )
+    plan.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's settings (appendix B.2): 50 actions per trial instead of the calibrated 20 (the "
+        "planner's defaults, 140 x 10 random shooting, are the paper's already)",
+    )
     plan.add_argument("--tolerance", type=float, default=0.03, help="success radius in metres (default 0.03)")
     plan.add_argument(
         "--min-move", type=float, help="tasks: an object must have moved at least this far (m; default 0.04)"
@@ -54,7 +64,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     plan.add_argument(
         "--action-stats",
-        help="references: a training dataset whose action mean/std to sample from (default: uniform in bounds)",
+        help="references: a training dataset whose action mean/std to sample from, or 'uniform' (default: "
+        "the task set's calibration, else uniform in the bounds; a checkpoint uses its own)",
     )
     plan.add_argument(
         "--goal",
@@ -138,12 +149,31 @@ def load_planning_tasks(source: str, min_move: float | None) -> list[Any]:
     return list(load_tasks(source, **kwargs))
 
 
-def action_stats_of(source: str) -> dict[str, list[float]]:
-    from ghvae.data.windows import WindowDataset
+def plan_settings(args: argparse.Namespace, tasks: list[Any]) -> Any:
+    """Trial length and action statistics: flags, --paper, the model's own, the task set's calibration."""
+    import warnings
 
-    return WindowDataset(
-        source, context=1, horizon=1, split="train", cache=False, progress=False
-    ).action_stats()
+    from ghvae.data.calibration import read_calibration, resolve_plan_settings
+
+    settings = resolve_plan_settings(
+        tasks=args.tasks,
+        checkpoint=args.checkpoint is not None,
+        max_steps=args.max_steps,
+        action_stats=args.action_stats,
+        paper=args.paper,
+    )
+    record = read_calibration(args.tasks)
+    if record is not None:
+        frames = int(record["episode_steps"]) + 1
+        other = sorted({t.length for t in tasks if t.length != frames})
+        if other:
+            warnings.warn(
+                f"{args.tasks} was calibrated for goal episodes of {frames} frames, but holds episodes of "
+                f"{other} frames: the README's reference rates need `ghvae collect --policy goal` at its "
+                "default --steps",
+                stacklevel=2,
+            )
+    return settings
 
 
 def plan_command(args: argparse.Namespace) -> int:
@@ -161,24 +191,26 @@ def plan_command(args: argparse.Namespace) -> int:
     if not tasks:
         raise GhvaeError(f"{args.tasks} holds no goal task (no episode in which an object moved far enough)")
     env = args.env or tasks[0].env
+    settings = plan_settings(args, tasks)
     spec = PlanSpec(
         model=model,
         env=env,
         planner=planner,
         seed=args.seed,
-        max_steps=args.max_steps,
+        max_steps=settings.max_steps,
         tolerance=args.tolerance,
         context=args.context,
         resolution=args.resolution,
-        action_stats=action_stats_of(args.action_stats) if args.action_stats else None,
+        action_stats=settings.action_stats,
         record_dir=str(args.record) if args.record else None,
         goal=args.goal,
     )
     result = evaluate_planning(spec, tasks, trials=args.trials, workers=args.workers)
     result["tasks"] = str(args.tasks)
+    result["settings"] = settings.to_dict()
     if args.checkpoint is not None:
         result["source"] = str(args.checkpoint)
-    _emit(result, args, _plan_summary)
+    _emit(result, args, lambda r: f"{_plan_summary(r)}\n{settings.summary()}")
     return 0
 
 

@@ -160,10 +160,11 @@ def expand(plan: Plan) -> list[Job]:
                 "trials": evaluation.trials,
                 "planner": evaluation.planner,
                 "sequences": evaluation.sequences,
-                "max_steps": evaluation.max_steps,
                 "seed": evaluation.seed,
                 "action_stats": data.get("source"),
                 **({"hold": True} if evaluation.hold else {}),  # absent when off: older runs' keys hold
+                # absent when not set: `eval plan` takes the task set's calibration
+                **({"max_steps": evaluation.max_steps} if evaluation.max_steps is not None else {}),
             }
             job_deps = (
                 deps if model_name == "checkpoint" else ["prepare", *deps[1:]]

@@ -16,6 +16,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ghvae.config import load_model_config
+from ghvae.data.calibration import default_steps
 from ghvae.errors import GhvaeError
 
 
@@ -59,6 +60,14 @@ class CollectSpec(Strict):
     seed: int = 0
     policy: Literal["explore", "goal"] = "explore"
     env_kwargs: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _steps_by_policy(cls, data: Any) -> Any:
+        """Without steps, goal episodes get the calibrated length (12), as `ghvae collect` gives them."""
+        if isinstance(data, dict) and "steps" not in data:
+            return {**data, "steps": default_steps(str(data.get("policy", "explore")))}
+        return data
 
 
 class SyntheticSpec(Strict):
@@ -148,7 +157,8 @@ class EvalSpec(Strict):
     collect_tasks: CollectSpec | None = None  # plan: collect the goal episodes first if missing
     trials: int = Field(10, ge=1)
     sequences: int = Field(140, ge=1)  # plan: action sequences sampled per re-plan (the paper's 140)
-    max_steps: int = Field(50, ge=1)  # plan: actions per trial (the paper's 50)
+    # plan: actions per trial; None: `eval plan`'s default (the task set's calibration, 20; the paper's is 50)
+    max_steps: int | None = Field(None, ge=1)
     planner: Literal["shooting", "cem"] = "shooting"
     hold: bool = False  # plan: one sampled sequence holds still (`ghvae eval plan --hold`; not the paper's)
     references: list[Literal["oracle", "random"]] = Field(default_factory=list)

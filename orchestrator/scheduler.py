@@ -500,8 +500,6 @@ def command_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
         spec["planner"],
         "--samples",
         str(spec["sequences"]),
-        "--max-steps",
-        str(spec["max_steps"]),
         "--seed",
         str(spec["seed"]),
         "--record",
@@ -512,6 +510,8 @@ def command_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
         argv += ["--action-stats", spec["action_stats"]]  # the training data's action distribution
     if spec.get("hold"):
         argv.append("--hold")
+    if spec.get("max_steps") is not None:
+        argv += ["--max-steps", str(spec["max_steps"])]
     return argv
 
 

@@ -150,6 +150,38 @@ def test_explore_policy_moves_objects_more_than_uniform_actions() -> None:
     assert explore_share >= 0.5 and explore_share > uniform_share + 0.25, (explore_share, uniform_share)
 
 
+def test_the_planning_calibration_replays_exploration_and_records_a_given_datasets_statistics(
+    tmp_path: Path,
+) -> None:
+    from ghvae.data.calibration import dataset_action_stats, exploration_action_stats, read_calibration
+
+    explore = tmp_path / "explore"
+    collect_dataset("tabletop-push", explore, 6, steps=5, seed=3, resolution=32, progress=False)
+    env = make_env("tabletop-push", resolution=32)
+    try:
+        replayed = exploration_action_stats(env, episodes=6, steps=5, seed=3)
+    finally:
+        env.close()
+    stored = dataset_action_stats(explore)  # what --action-stats DATASET gives: its training split
+    np.testing.assert_allclose(replayed["mean"], stored["mean"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(replayed["std"], stored["std"], rtol=0, atol=1e-12)
+
+    goals = tmp_path / "goals"
+    collect_dataset(
+        "tabletop-push", goals, 1, policy="goal", resolution=32, progress=False, action_stats=explore
+    )
+    record = read_calibration(goals)
+    assert (
+        record["action_stats"]["mean"] == stored["mean"] and str(explore) in record["action_stats"]["source"]
+    )
+    collect_dataset("tabletop-push", goals, 1, policy="goal", resolution=32, progress=False)  # an append
+    assert read_calibration(goals) == record  # keeps the record; nothing recomputed
+    assert read_calibration(explore) is None  # exploration data has no planning record
+
+    with pytest.raises(DataError, match="--action-stats .* with --policy goal"):
+        collect_dataset("tabletop-push", tmp_path / "x", 1, progress=False, action_stats=explore)
+
+
 def test_goal_episodes_are_planning_tasks(tmp_path: Path) -> None:
     root = tmp_path / "goals"
     report = collect_dataset(

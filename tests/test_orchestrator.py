@@ -525,6 +525,26 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
     assert "--hold" in argvs[True] and "--hold" not in argvs[False] and keys[True] != keys[False]
 
 
+def test_a_plan_evaluation_without_max_steps_leaves_the_trial_length_to_the_task_set(tmp_path: Path) -> None:
+    from orchestrator.jobs import expand
+    from orchestrator.scheduler import command_argv
+
+    goals = {k: v for k, v in GOALS.items() if k != "steps"}
+    evaluation = {"kind": "plan", "env": "tabletop-push", "tasks": str(tmp_path / "goals")}
+    argvs = {}
+    for max_steps in (None, 50):
+        chosen = {"max_steps": max_steps} if max_steps else {}
+        path = write_plan(
+            tmp_path, f"steps{max_steps}", evaluations=[{**evaluation, **chosen, "collect_tasks": goals}]
+        )
+        _, [(_, plan)] = load_plan(path)
+        jobs = {j.id: j for j in expand(plan)}
+        assert jobs["tasks-1"].spec["steps"] == 12  # goal episodes default to the calibrated length
+        argvs[max_steps] = command_argv("eval-plan", jobs["eval-plan-1-checkpoint"].spec, tmp_path)
+    assert "--max-steps" not in argvs[None]  # `eval plan` takes the task set's calibration (20)
+    assert argvs[50][argvs[50].index("--max-steps") + 1] == "50"
+
+
 def test_read_commands_never_create_a_runs_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     typo = tmp_path / "TYPO"
     for argv in (["status"], ["status", "r"], ["logs", "r"], ["cancel", "r"], ["resume", "r"]):

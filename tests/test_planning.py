@@ -4,6 +4,7 @@ the references (oracle beats random), a tiny checkpoint planning repeatably, and
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -15,8 +16,16 @@ import numpy as np
 import pytest
 import torch
 
+from ghvae.data.calibration import (
+    CALIBRATED_MAX_STEPS,
+    GOAL_STEPS,
+    PAPER_MAX_STEPS,
+    read_calibration,
+    resolve_plan_settings,
+)
+from ghvae.data.meta import read_meta, write_meta
 from ghvae.data.tasks import load_tasks
-from ghvae.errors import GhvaeError
+from ghvae.errors import DataError, GhvaeError
 from ghvae.evaluation import (
     PlanSpec,
     _Worker,
@@ -380,7 +389,7 @@ def goal_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from ghvae.data.collect import collect_dataset
 
     root = tmp_path_factory.mktemp("goal") / "tabletop-goal"
-    collect_dataset("tabletop-push", root, 2, steps=12, policy="goal", resolution=32, progress=False)
+    collect_dataset("tabletop-push", root, 2, policy="goal", resolution=32, progress=False)
     return root
 
 
@@ -461,6 +470,77 @@ def test_eval_plan_command_reports_the_json_fields_and_records_trials(
 
     assert main([*oracle[:-2], "--tasks", str(goal_dataset), "--env", "metaworld/push-v3"]) == 2
     assert "--env tabletop-push" in capsys.readouterr().err
+
+
+# -- the settings a trial runs with: flags, --paper, the model's own, the task set's calibration ------
+def test_a_goal_collection_records_the_calibrated_planning_settings(goal_dataset: Path) -> None:
+    record = read_calibration(goal_dataset)
+    assert record is not None
+    assert record["max_steps"] == CALIBRATED_MAX_STEPS == 20 and record["episode_steps"] == GOAL_STEPS == 12
+    assert all(t.length == GOAL_STEPS + 1 for t in load_tasks(goal_dataset))  # collect's default --steps
+    stats = record["action_stats"]
+    assert len(stats["mean"]) == len(stats["std"]) == 4 and "explore policy" in stats["source"]
+
+
+def _plan_json(args: list[str], capsys: pytest.CaptureFixture) -> dict:
+    from ghvae_cli.main import main
+
+    assert main(["eval", "plan", *args, "--trials", "1", "--workers", "1", "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_eval_plan_without_flags_takes_the_task_sets_calibration_and_flags_override_it(
+    goal_dataset: Path, capsys: pytest.CaptureFixture
+) -> None:
+    random = ["--model", "random", "--tasks", str(goal_dataset)]
+    recorded = read_calibration(goal_dataset)["action_stats"]
+    calibrated = _plan_json(random, capsys)
+    assert calibrated["max_steps"] == 20 and calibrated["results"][0]["steps"] == 20
+    assert calibrated["settings"]["max_steps"]["source"].startswith("the task set's calibration")
+    assert calibrated["settings"]["actions"]["source"].endswith(recorded["source"])
+    assert calibrated["distribution"]["source"] == "dataset"
+    assert calibrated["distribution"]["mean"] == pytest.approx(recorded["mean"])
+
+    flagged = _plan_json([*random, "--max-steps", "3", "--action-stats", "uniform"], capsys)
+    assert flagged["max_steps"] == 3 and flagged["settings"]["max_steps"]["source"] == "--max-steps"
+    assert flagged["distribution"]["source"] == "uniform"
+
+    from ghvae_cli.main import main
+
+    assert main(["eval", "plan", *random, "--trials", "1", "--workers", "1", "--max-steps", "2"]) == 0
+    assert "settings: max_steps 2 (--max-steps); actions from the task set's calibration" in (
+        capsys.readouterr().out
+    )
+
+
+def test_the_papers_trial_length_is_one_flag_away_and_a_checkpoint_keeps_its_own_actions(
+    goal_dataset: Path,
+) -> None:
+    recorded = read_calibration(goal_dataset)["action_stats"]
+    paper = resolve_plan_settings(tasks=goal_dataset, checkpoint=False, paper=True)
+    assert (paper.max_steps, paper.max_steps_source) == (PAPER_MAX_STEPS, "--paper") == (50, "--paper")
+    assert paper.action_stats == {"mean": recorded["mean"], "std": recorded["std"]}  # the training data's
+    assert resolve_plan_settings(tasks=goal_dataset, checkpoint=False, paper=True, max_steps=7).max_steps == 7
+
+    model = resolve_plan_settings(tasks=goal_dataset, checkpoint=True)
+    assert model.max_steps == 20 and model.action_stats is None
+    assert model.action_stats_source == "the model's training statistics"
+    with pytest.raises(DataError, match="--action-stats is for --model oracle"):
+        resolve_plan_settings(tasks=goal_dataset, checkpoint=True, action_stats="uniform")
+
+
+def test_a_task_set_collected_before_the_calibration_record_keeps_its_old_settings(
+    goal_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    old = tmp_path / "old-goals"
+    shutil.copytree(goal_dataset, old)
+    meta = read_meta(old)
+    del meta["planning"]
+    write_meta(old, meta)
+    result = _plan_json(["--model", "random", "--tasks", str(old)], capsys)
+    assert result["max_steps"] == 50 and result["distribution"]["source"] == "uniform"
+    assert "without a calibration record" in result["settings"]["max_steps"]["source"]
+    assert "records no calibration" in result["settings"]["actions"]["source"]
 
 
 def test_the_svg_baseline_plans_through_the_same_predict_call(tmp_path: Path) -> None:

@@ -223,20 +223,30 @@ def collect_dataset(
     env: str,
     out: Path,
     episodes: int,
-    steps: int = 20,
+    steps: int | None = None,
     workers: int = 1,
     seed: int = 0,
     policy: str = "explore",
     resolution: int = 64,
     env_kwargs: dict[str, Any] | None = None,
     progress: bool = True,
+    action_stats: str | Path | None = None,
 ) -> CollectReport:
     """Collect `episodes` episodes of `steps` actions (steps + 1 frames) into the LeRobot dataset `out`,
     creating it or appending to it. Returns what was written and the share of episodes that moved an
     object. Raises DataError for bad arguments or a DIR that holds something else; nothing already
-    written is touched on failure."""
+    written is touched on failure.
+
+    `steps` defaults by policy (`calibration.default_steps`). A goal collection also records the planning
+    calibration (`ghvae.data.calibration`), with the action statistics of the dataset `action_stats`
+    when given, else of the exploration policy; an append keeps the record already there."""
+    from ghvae.data.calibration import default_steps, goal_calibration
+
     if policy not in POLICIES:
         raise DataError(f"--policy must be one of {POLICIES}, got {policy!r}")
+    if action_stats is not None and policy != "goal":
+        raise DataError("--action-stats is recorded for planning on goal tasks: use it with --policy goal")
+    steps = default_steps(policy) if steps is None else steps
     for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
         if not isinstance(value, int) or value < 1:
             raise DataError(f"--{name} must be a positive integer, got {value!r}")
@@ -292,6 +302,10 @@ def collect_dataset(
                     f"{out} has other features than this collection would write; choose another directory"
                 )
 
+        existing_meta = read_meta(out)
+        planning = (existing_meta or {}).get("planning")
+        if policy == "goal" and (planning is None or action_stats is not None):
+            planning = goal_calibration(probe, action_stats)
         moved: list[bool] = []
 
         def update_meta(existing: dict[str, Any] | None, first: int) -> dict[str, Any]:
@@ -312,7 +326,15 @@ def collect_dataset(
             )
             total = sum(r["episodes"] for r in runs)
             share = sum(r["moved_episodes"] for r in runs) / total if total else 0.0
-            return {**(existing or {}), **run_meta, "format": FORMAT, "runs": runs, "moved_share": share}
+            record = {"planning": planning} if planning is not None else {}
+            return {
+                **(existing or {}),
+                **run_meta,
+                **record,
+                "format": FORMAT,
+                "runs": runs,
+                "moved_share": share,
+            }
 
         writer = LeRobotWriter(
             out,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ghvae.data.policies import NoFeasiblePush, make_policy
+from ghvae.data.policies import ExplorePolicy, GoalPolicy, NoFeasiblePush, make_policy
 from ghvae.envs.base import SimEnv
 from ghvae.errors import DataError
 
@@ -70,8 +70,10 @@ def max_displacement(poses: np.ndarray, mask: np.ndarray) -> float:
     return float(distance[active].max()) if active.any() else 0.0
 
 
-def run_episode(env: SimEnv, spec: EpisodeSpec) -> EpisodeRecord:
-    start = time.perf_counter()
+def start_episode(env: SimEnv, spec: EpisodeSpec) -> ExplorePolicy | GoalPolicy:
+    """Reset `env` to the episode's scene (redrawn while the policy finds none it can act in) and return
+    its policy, set up at the first recorded frame. Shared by collection and by the planning calibration,
+    which replays exploration episodes without rendering them."""
     reset_seed, rng = episode_generators(spec.seed, spec.index)
     for draw in range(SCENE_DRAWS):
         env.reset(seed=reset_seed + draw)
@@ -86,6 +88,12 @@ def run_episode(env: SimEnv, spec: EpisodeSpec) -> EpisodeRecord:
             f"{spec.policy} episode; this environment's layout does not suit the {spec.policy} policy"
         )
     policy.setup()
+    return policy
+
+
+def run_episode(env: SimEnv, spec: EpisodeSpec) -> EpisodeRecord:
+    start = time.perf_counter()
+    policy = start_episode(env, spec)
     n = spec.steps + 1
     slots = len(env.object_names)
     record = EpisodeRecord(
