@@ -19,6 +19,7 @@ import multiprocessing as mp
 import os
 import time
 import traceback
+import warnings
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -253,10 +254,15 @@ def collect_dataset(
                 f"{env} steps at {fps:g} Hz; a LeRobot dataset needs a whole number of frames per second "
                 "(choose action_repeat so that it is one)"
             )
-        if policy == "goal" and (probe.ee_step is None or probe.workspace is None or not probe.object_names):
+        problem = probe.scripting_problem
+        if problem is not None and policy == "goal":
             raise DataError(
-                f"{env} has no known end-effector workspace, step size or free-joint objects, which the "
-                "scripted goal policy needs; use --policy explore (random actions) for it"
+                f"the scripted goal policy cannot drive {env}: {problem}. Name the missing parts with "
+                "--env-kwarg (see the README's Data section), or use --policy explore (random actions)"
+            )
+        if problem is not None:
+            warnings.warn(
+                f"exploring {env} with random actions only (no pushes or grasps): {problem}", stacklevel=2
             )
         make_kwargs = dict(probe.make_kwargs)
         make_kwargs.pop("resolution", None)

@@ -11,7 +11,8 @@ in a bin rarely touch anything. Each episode draws one mode:
   - random (20%): uniform random translations, a gripper that toggles now and then.
 Scripted steps get Gaussian noise (sigma 0.25) and, with probability 0.1, a uniform random action; a
 phase that has not reached its target after 6 steps (another object or a wall in the way) moves on.
-Environments without a known workspace and step size (generic gymnasium ids) get the random mode only.
+Environments whose parts are neither known nor found (`SimEnv.scripting_problem`: no end effector,
+workspace, step size or objects, or an action that is not [dx, dy, dz, gripper]) get the random mode only.
 
 goal: one clean scripted push of one object by 6-10 cm, from a start pose to a target both inside the
 objects' region, in a direction within 70 degrees of the camera's (pushed from its far side, the object
@@ -50,12 +51,11 @@ class _Scripted:
     """Shared machinery: P-control toward a target and phase bookkeeping."""
 
     def __init__(self, env: SimEnv, rng: np.random.Generator, steps: int) -> None:
-        if env.ee_step is None or env.workspace is None or env.action_dim != 4:
-            raise GhvaeError(
-                f"{env.name} has no known end-effector workspace and step size (or its action is not "
-                "[dx, dy, dz, gripper]); scripted goal episodes need them"
-            )
+        problem = env.scripting_problem
+        if problem is not None or env.ee_step is None or env.workspace is None:
+            raise GhvaeError(f"{env.name} cannot be scripted: {problem}")
         self.env, self.rng, self.steps = env, rng, steps
+        self.ee_step = env.ee_step
         self.low, self.high = (np.asarray(b, float) for b in env.workspace)
         self.phase = 0
         self._in_phase = 0
@@ -74,7 +74,7 @@ class _Scripted:
     def toward(self, target: np.ndarray, tolerance: float = 0.012) -> tuple[np.ndarray, bool]:
         target = np.clip(target, self.low, self.high)
         delta = target - self.ee()
-        return np.clip(delta / self.env.ee_step, -1.0, 1.0), bool(np.linalg.norm(delta) < tolerance)
+        return np.clip(delta / self.ee_step, -1.0, 1.0), bool(np.linalg.norm(delta) < tolerance)
 
     def objects(self) -> dict[str, np.ndarray]:
         return self.env.object_positions()
@@ -82,7 +82,7 @@ class _Scripted:
 
 class ExplorePolicy(_Scripted):
     def __init__(self, env: SimEnv, rng: np.random.Generator, steps: int) -> None:
-        self.random_only = env.ee_step is None or env.workspace is None or env.action_dim != 4
+        self.random_only = env.scripting_problem is not None
         self.env, self.rng, self.steps = env, rng, steps
         self.gripper = float(rng.choice([-1.0, 1.0]))
         if self.random_only:

@@ -17,6 +17,7 @@ __all__ = ["ENV_NAMES", "EnvError", "SimEnv", "make_env"]
 
 ENV_NAMES = ("tabletop-push", "metaworld/<task>", "<gymnasium id>", "<module>:<EnvId>")
 _RENDER_KWARGS = ("antialias", "upright")
+GYM_PARTS = ("ee_body", "ee_site", "objects", "ee_step", "workspace")  # named parts of a gymnasium env
 
 
 def _jsonable(value: Any) -> Any:
@@ -37,9 +38,11 @@ def make_env(
 ) -> SimEnv:
     """Make, and reset once with `seed`, the environment `name`.
 
-    Keyword arguments go to the environment, except `antialias` and `upright` (rendering) and, for
-    gymnasium and Meta-World environments, `action_repeat`; `ee_body` names the end-effector body of a
-    generic gymnasium environment. `env.make_kwargs` holds what remakes the same environment.
+    Keyword arguments go to the environment, except `antialias` and `upright` (rendering), for
+    gymnasium and Meta-World environments `action_repeat`, and for other gymnasium environments the
+    parts that `ghvae.envs.discovery` otherwise looks for: `ee_body` or `ee_site` (the end effector),
+    `objects` (body names), `ee_step` (metres per unit action) and `workspace` ([[x0, y0, z0],
+    [x1, y1, z1]]). `env.make_kwargs` holds what remakes the same environment.
     """
     render = {k: kwargs.pop(k) for k in _RENDER_KWARGS if k in kwargs}
     recorded = _jsonable({**kwargs, **render})
@@ -75,7 +78,7 @@ def _make_backend(name: str, kwargs: dict[str, Any]) -> Any:
     import gymnasium as gym
 
     repeat = kwargs.pop("action_repeat", None)
-    ee_body = kwargs.pop("ee_body", None)
+    parts = {k: kwargs.pop(k) for k in GYM_PARTS if k in kwargs}
     binary = kwargs.pop("binary_gripper", True)
     kwargs.setdefault("disable_env_checker", True)  # we step the unwrapped core; its warnings are noise here
     try:
@@ -89,10 +92,15 @@ def _make_backend(name: str, kwargs: dict[str, Any]) -> Any:
     try:
         core = mujoco_core(env, name)
         if is_metaworld_env(core):
+            if parts:
+                raise EnvError(
+                    f"{name!r} is a Meta-World environment, whose end effector, objects and workspace are "
+                    f"known: drop {sorted(parts)}"
+                )
             return MetaWorldBackend(
                 core, reset_env=env, action_repeat=repeat or DEFAULT_REPEAT, binary_gripper=binary
             )
-        return GymBackend(env, name, action_repeat=repeat or 1, ee_body=ee_body)
+        return GymBackend(env, name, action_repeat=repeat or 1, **parts)
     except BaseException:
         env.close()
         raise

@@ -8,7 +8,15 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ghvae.envs.base import Backend, EnvError, free_joint_bodies
+from ghvae.envs.base import Backend, EnvError
+from ghvae.envs.discovery import (
+    check_ee_step,
+    check_workspace,
+    find_end_effector,
+    find_objects,
+    find_workspace,
+    probe_ee_step,
+)
 from ghvae.envs.tabletop import TabletopPushEnv
 
 
@@ -70,11 +78,23 @@ class GymBackend(Backend):
 
     reset() goes through the wrappers (so task-selecting wrappers run); step() drives the unwrapped core,
     `action_repeat` times: episode length is ours, and a restored state must not depend on wrapper
-    counters such as TimeLimit's. The end effector is `ee_body`'s position where given, else qpos.
+    counters such as TimeLimit's. Objects, end effector, step size and workspace are found in the model
+    (`ghvae.envs.discovery`) unless named; the end-effector state is its xyz where one is known, else
+    qpos. Finding the workspace and step size resets the environment a few times (seeds 0..3) and steps
+    it, so it is done only for a 4-D action with an end effector and objects, the scripted policies' case.
     """
 
     def __init__(
-        self, env: gym.Env, name: str, *, action_repeat: int = 1, ee_body: str | None = None
+        self,
+        env: gym.Env,
+        name: str,
+        *,
+        action_repeat: int = 1,
+        ee_body: str | None = None,
+        ee_site: str | None = None,
+        objects: list[str] | None = None,
+        ee_step: float | None = None,
+        workspace: Any = None,
     ) -> None:
         self.env, self.core = env, mujoco_core(env, name)
         self.model, self.data = self.core.model, self.core.data
@@ -88,17 +108,42 @@ class GymBackend(Backend):
         dt = float(getattr(self.core, "dt", self.model.opt.timestep))
         self.fps = 1.0 / (dt * action_repeat)
         self.default_camera = getattr(getattr(self.core, "mujoco_renderer", None), "camera_name", None)
-        if ee_body is not None:
-            try:
-                self._ee_body = self.model.body(ee_body).id
-            except KeyError:
-                bodies = [self.model.body(i).name for i in range(self.model.nbody)]
-                raise EnvError(f"ee_body {ee_body!r} not in {name!r}; its bodies are {bodies}") from None
-            self.ee_names = ["x", "y", "z"]
-        else:
-            self._ee_body = None
-            self.ee_names = [f"qpos{i}" for i in range(self.model.nq)]
-        self._objects = free_joint_bodies(self.model)
+        self._discover(ee_body, ee_site, objects, ee_step, workspace)
+
+    def _discover(
+        self,
+        ee_body: str | None,
+        ee_site: str | None,
+        objects: list[str] | None,
+        ee_step: float | None,
+        workspace: Any,
+    ) -> None:
+        model, data = self.model, self.data
+        self._ee, ee_problem = find_end_effector(model, ee_body, ee_site)
+        self.ee_names = ["x", "y", "z"] if self._ee is not None else [f"qpos{i}" for i in range(model.nq)]
+        self._objects = find_objects(model, objects, self._ee)
+        self.ee_step = None if ee_step is None else check_ee_step(ee_step)
+        self.workspace = None if workspace is None else check_workspace(workspace)
+        self.problems = [ee_problem] if ee_problem else []
+        if not self._objects:
+            self.problems.append(
+                "no objects: it has no free-joint body but a mocap-held hand; name the bodies to move with "
+                f"objects=[NAME, ...] (its bodies: {[model.body(i).name for i in range(model.nbody)]})"
+            )
+        if len(self.action_low) != 4:
+            self.problems.append(f"its action is {len(self.action_low)}-D, not [dx, dy, dz, gripper]")
+        if self.problems or self._ee is None:
+            return
+        if self.workspace is None:
+            self.workspace, problem = find_workspace(model, data, self._objects, self.reset)
+            if problem:
+                self.problems.append(problem)
+        if self.ee_step is None:
+            self.ee_step, problem = probe_ee_step(
+                model, data, self._ee, self.step, self.action_low, self.action_high
+            )
+            if problem:
+                self.problems.append(problem)
 
     def reset(self, seed: int | None) -> tuple[Any, dict]:
         return self.env.reset(seed=seed)
@@ -113,8 +158,8 @@ class GymBackend(Backend):
         return obs, total, terminated, truncated, info
 
     def ee_state(self) -> np.ndarray:
-        if self._ee_body is not None:
-            return self.data.xpos[self._ee_body].astype(np.float32)
+        if self._ee is not None:
+            return self._ee.position(self.data).astype(np.float32)
         return self.data.qpos.astype(np.float32)
 
     def object_names(self) -> list[str]:

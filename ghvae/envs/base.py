@@ -46,6 +46,7 @@ class Backend:
     ee_names: list[str] = []
     action_names: list[str] = []
     forwards_after_step: bool = False  # True where step() already leaves xpos consistent with qpos
+    problems: list[str] = []  # parts the scripted policies need that were not found, each naming the fix
     robot_type: str = "mujoco"
 
     def reset(self, seed: int | None) -> tuple[Any, dict]:
@@ -249,6 +250,20 @@ class SimEnv:
     @property
     def workspace(self) -> tuple[np.ndarray, np.ndarray] | None:
         return self.backend.workspace
+
+    @property
+    def scripting_problem(self) -> str | None:
+        """Why the scripted policies (push, grasp, goal episodes) cannot drive this environment, naming
+        what to supply; None where they can."""
+        problems = list(self.backend.problems)
+        if not problems:
+            if self.action_dim != 4:
+                problems.append(f"its action is {self.action_dim}-D, not [dx, dy, dz, gripper]")
+            if self.ee_step is None or self.workspace is None:
+                problems.append("its end-effector step size and workspace are not known")
+            if not self.object_names:
+                problems.append("it has no objects")
+        return "; ".join(problems) or None
 
     # -- lifetime ---------------------------------------------------------------------------------
 
