@@ -40,6 +40,16 @@ def test_parts_are_found_in_the_model() -> None:
         state = env.get_physics_state()
         env.reset(seed=0)
         np.testing.assert_array_equal(env.get_physics_state(), state)
+        # The mocap target is part of the state: a fresh env replays the same steps bit for bit.
+        actions = np.random.default_rng(0).uniform(-1, 1, (4, 4)).astype(np.float32)
+        for action in actions:
+            env.step(action)
+        end = env.get_physics_state()
+    with make_env(UNSEEN, seed=5) as fresh:
+        fresh.set_physics_state(state)
+        for action in actions:
+            fresh.step(action)
+        np.testing.assert_array_equal(fresh.get_physics_state(), end)
 
 
 def test_parts_discovery_cannot_find_are_named() -> None:
@@ -70,6 +80,8 @@ def test_parts_discovery_cannot_find_are_named() -> None:
     ):
         with pytest.raises(EnvError, match=message):
             make_env(UNSEEN, **kwargs)
+    with pytest.raises(EnvError, match="Meta-World environment"):
+        make_env("metaworld:Meta-World/MT1", env_name="push-v3", ee_body="hand")
 
 
 def test_exploration_moves_the_object_more_than_uniform_actions() -> None:
