@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ghvae.cores import available_cores
 from ghvae.errors import CheckpointError, GhvaeError
 from ghvae.planning.planners import PlannerConfig
 
@@ -91,13 +92,6 @@ def stderr_of_rate(successes: int, n: int) -> float:
         return float("nan")
     p = successes / n
     return math.sqrt(p * (1 - p) / n)
-
-
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 # -- planning -------------------------------------------------------------------------------------

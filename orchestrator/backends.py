@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from ghvae.cores import available_cores
 from ghvae.errors import GhvaeError
 
 
@@ -35,10 +36,17 @@ def job_argv(kind: str, job_file: Path, processes: int = 1) -> list[str]:
     return [sys.executable, *worker]
 
 
-def job_env(cpus: float) -> dict[str, str]:
-    """The job's environment: its CPU share as its thread count (oversubscribed oneDNN threads crawl)."""
+def job_env(cpus: float, shares_cores: bool = False) -> dict[str, str]:
+    """The job's environment: its CPU share as its thread count (oversubscribed oneDNN threads crawl).
+
+    `shares_cores`: jobs running at once ask for more threads than the machine has cores, so OpenMP
+    threads sleep instead of spinning while they wait: two 2-thread training loops on 2 cores took 7.3 s
+    a step each spinning (libgomp's default) and 1.0 s passive, against 0.44 s (passive 0.49) alone.
+    """
     env = dict(os.environ)
     env["OMP_NUM_THREADS"] = str(max(1, int(cpus)))
+    if shares_cores:
+        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     env.setdefault("HF_HUB_OFFLINE", "1")
     env.setdefault("MUJOCO_GL", "egl")
     env["PYTHONUNBUFFERED"] = "1"
@@ -86,12 +94,16 @@ class LocalHandle:
 class LocalBackend:
     name = "local"
 
+    def __init__(self, max_parallel: int = 1) -> None:
+        self.max_parallel = max_parallel  # jobs that may run at once on this machine
+
     def launch(self, argv: list[str], log_path: Path, cpus: float, gpus: float) -> LocalHandle:
         log = open(log_path, "a")  # noqa: SIM115 (closed when the process is reaped)
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
         log.flush()
+        env = job_env(cpus, shares_cores=self.max_parallel * max(1, int(cpus)) > available_cores())
         process = subprocess.Popen(
-            argv, stdout=log, stderr=subprocess.STDOUT, env=job_env(cpus), start_new_session=True
+            argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
         return LocalHandle(process, log)
 
@@ -190,5 +202,5 @@ def check_backend(name: str, address: str | None, timeout: float = 5.0) -> None:
         ) from None
 
 
-def make_backend(name: str, address: str | None) -> Backend:
-    return RayBackend(address) if name == "ray" else LocalBackend()
+def make_backend(name: str, address: str | None, max_parallel: int = 1) -> Backend:
+    return RayBackend(address) if name == "ray" else LocalBackend(max_parallel)

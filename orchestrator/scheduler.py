@@ -36,6 +36,7 @@ from orchestrator.store import (
 from orchestrator.worker import EXIT_CANCELLED, EXIT_INVALID_INPUT
 
 EXIT_UNKNOWN = -1  # an adopted process ended; not our child, so its exit status is not known
+CANCEL_WAIT_SECONDS = 120.0  # how long `ghvae cancel` waits for a scheduler-less run's stages to stop
 
 
 def work_dir(runs_dir: Path, key: str) -> Path:
@@ -173,14 +174,25 @@ def cancel_run(store: Store, run_id: str) -> str:
     if lease_holder(run) is not None:
         store.set_run(run_id, state="cancelling")
         return "cancelling (jobs stop at their next step and keep a checkpoint)"
+    stopping = [j for j in store.jobs(run_id) if j["state"] == "running" and job_process_alive(j)]
+    for job in stopping:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(job["pid"], signal.SIGTERM)  # a stage checkpoints and exits
+    # Wait for them: once cancel returns, their checkpoints are on disk and a resume cannot meet them.
+    deadline = time.time() + CANCEL_WAIT_SECONDS
+    while any(job_process_alive(j) for j in stopping) and time.time() < deadline:
+        time.sleep(0.2)
+    still = [j["id"] for j in stopping if job_process_alive(j)]
+    if still:
+        raise GhvaeError(
+            f"run {run_id}: jobs {still} were asked to stop but still run after {CANCEL_WAIT_SECONDS:.0f} s; "
+            f"run `ghvae cancel {run_id}` again once they have checkpointed"
+        )
     for job in store.jobs(run_id):
-        if job["state"] == "running" and job_process_alive(job):
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(job["pid"], signal.SIGTERM)  # a stage checkpoints and exits
         if job["state"] in ("running", "pending", "lost"):
             store.set_job(run_id, job["id"], state="cancelled", ended=job["ended"] or time.time())
     store.set_run(run_id, state="cancelled", ended=time.time())
-    return "cancelled (it had no scheduler; running jobs were asked to stop at a checkpoint)"
+    return "cancelled (it had no scheduler; running jobs stopped at a checkpoint)"
 
 
 @dataclass
@@ -571,11 +583,12 @@ def schedule(
         refuse_if_driven(store, run_id)
     name = backend or store.run(run_ids[0])["backend"]
     plan = run_plan(store, run_ids[0])
+    parallel = default_parallel(store, run_ids)
     scheduler = Scheduler(
         store,
         run_ids,
-        make_backend(name, address or plan.resources.address),
-        default_parallel(store, run_ids),
+        make_backend(name, address or plan.resources.address, parallel),
+        parallel,
         quiet,
         resume,
     )
