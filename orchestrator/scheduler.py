@@ -20,6 +20,7 @@ from typing import Any
 
 import yaml
 
+from ghvae.cores import available_cores
 from ghvae.errors import GhvaeError
 from ghvae.fileio import atomic_write_json
 from orchestrator.backends import Backend, Handle, check_backend, job_argv, make_backend
@@ -545,7 +546,7 @@ def default_parallel(store: Store, run_ids: list[str]) -> int:
     plan = run_plan(store, run_ids[0])
     if plan.resources.max_parallel:
         return plan.resources.max_parallel
-    return max(1, int((os.cpu_count() or 1) / plan.resources.cpus_per_job))
+    return max(1, int(available_cores() / plan.resources.cpus_per_job))
 
 
 @contextlib.contextmanager

@@ -73,3 +73,28 @@ def foreign_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
         dataset.save_episode()
     dataset.finalize()
     return root
+
+
+def moved_shares(env, episodes: int) -> tuple[float, float]:
+    """Shares of episodes that move an object by 1 cm: the explore policy's, then uniform random actions'."""
+    import numpy as np
+
+    from ghvae.data.episodes import EpisodeSpec, max_displacement, run_episode
+
+    explore = [run_episode(env, EpisodeSpec(i, 0, "explore", 20)).max_displacement for i in range(episodes)]
+    rng = np.random.default_rng(0)
+    uniform = []
+    for i in range(episodes):
+        env.reset(seed=1000 + i)
+        poses = [env.object_poses()]
+        for _ in range(20):
+            env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            poses.append(env.object_poses())
+        uniform.append(max_displacement(np.array(poses), env.object_mask()))
+    return float(np.mean(np.array(explore) >= 0.01)), float(np.mean(np.array(uniform) >= 0.01))
+
+
+@pytest.fixture
+def explore_and_uniform_shares():
+    """`moved_shares` as a fixture, so test modules need not import conftest."""
+    return moved_shares

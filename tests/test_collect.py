@@ -14,7 +14,7 @@ import pytest
 from ghvae.data import collect as collect_module
 from ghvae.data import episodes as episodes_module
 from ghvae.data.collect import PHYSICS_KEY, collect_dataset
-from ghvae.data.episodes import EpisodeSpec, episode_generators, frame_digest, max_displacement, run_episode
+from ghvae.data.episodes import EpisodeSpec, episode_generators, frame_digest, run_episode
 from ghvae.data.frame_cache import decode_all
 from ghvae.data.lerobot_io import open_layout, read_columns
 from ghvae.data.meta import read_meta
@@ -132,21 +132,10 @@ def test_metaworld_collection_replays_exactly(tmp_path: Path) -> None:
             assert frame_digest(env.render_frame()) == digest
 
 
-def test_explore_policy_moves_objects_more_than_uniform_actions() -> None:
+def test_explore_policy_moves_objects_more_than_uniform_actions(explore_and_uniform_shares) -> None:
     """The bias matters: most explore episodes move an object; uniform random actions rarely do."""
     with make_env("tabletop-push") as env:
-        explore = [run_episode(env, EpisodeSpec(i, 0, "explore", 20)).max_displacement for i in range(16)]
-        rng = np.random.default_rng(0)
-        uniform = []
-        for i in range(16):
-            env.reset(seed=1000 + i)
-            poses = [env.object_poses()]
-            for _ in range(20):
-                env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-                poses.append(env.object_poses())
-            uniform.append(max_displacement(np.array(poses), env.object_mask()))
-    explore_share = np.mean(np.array(explore) >= 0.01)
-    uniform_share = np.mean(np.array(uniform) >= 0.01)
+        explore_share, uniform_share = explore_and_uniform_shares(env, 16)
     assert explore_share >= 0.5 and explore_share > uniform_share + 0.25, (explore_share, uniform_share)
 
 

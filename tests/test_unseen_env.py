@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from ghvae.data.collect import collect_dataset
-from ghvae.data.episodes import EpisodeSpec, max_displacement, run_episode
 from ghvae.data.meta import read_meta
 from ghvae.data.tasks import load_tasks
 from ghvae.envs import EnvError, make_env
@@ -84,20 +83,9 @@ def test_parts_discovery_cannot_find_are_named() -> None:
         make_env("metaworld:Meta-World/MT1", env_name="push-v3", ee_body="hand")
 
 
-def test_exploration_moves_the_object_more_than_uniform_actions() -> None:
+def test_exploration_moves_the_object_more_than_uniform_actions(explore_and_uniform_shares) -> None:
     with make_env(UNSEEN, resolution=32) as env:
-        explore = [run_episode(env, EpisodeSpec(i, 0, "explore", 20)).max_displacement for i in range(12)]
-        rng = np.random.default_rng(0)
-        uniform = []
-        for i in range(12):
-            env.reset(seed=1000 + i)
-            poses = [env.object_poses()]
-            for _ in range(20):
-                env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-                poses.append(env.object_poses())
-            uniform.append(max_displacement(np.array(poses), env.object_mask()))
-    explore_share = np.mean(np.array(explore) >= 0.01)  # 67-83% over collection seeds 0-2
-    uniform_share = np.mean(np.array(uniform) >= 0.01)
+        explore_share, uniform_share = explore_and_uniform_shares(env, 12)  # explore 67-83% over seeds 0-2
     assert explore_share >= 0.5 and explore_share > uniform_share + 0.25, (explore_share, uniform_share)
 
 
