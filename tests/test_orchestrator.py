@@ -733,3 +733,18 @@ def test_cancel_of_an_ended_run_changes_nothing(tmp_path: Path, capsys: pytest.C
     err = refused(["cancel", "r", "--runs-dir", str(runs)], capsys)
     assert "has already ended (done at" in err
     assert (store.run("r")["state"], store.run("r")["ended"]) == ("done", 123.0)
+
+
+def test_local_jobs_that_share_cores_wait_passively(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from ghvae.cores import available_cores
+    from orchestrator.backends import LocalBackend
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    argv = [sys.executable, "-c", "import os; print(os.environ.get('OMP_WAIT_POLICY'))"]
+    seen = {}
+    for parallel in (1, available_cores() + 1):  # one job a machine, or more one-thread jobs than cores
+        handle = LocalBackend(parallel).launch(argv, tmp_path / f"log-{parallel}.txt", 1, 0)
+        assert handle.process.wait(timeout=60) == 0
+        handle.poll()
+        seen[parallel] = (tmp_path / f"log-{parallel}.txt").read_text().splitlines()[-1]
+    assert seen == {1: "None", available_cores() + 1: "PASSIVE"}
