@@ -5,7 +5,8 @@
 
 Each case is `profiling.step.profile_step(..., mode="measure")`: the estimate (FakeTensorMode, this
 process) beside the step run for real in a fresh process (`profiling.measure`: on CPU the peak anonymous
-RSS from /proc, on CUDA torch.cuda.max_memory_allocated), one case at a time. Prints one JSON line per
+RSS from /proc with a 1 MiB mmap threshold, then again with the default allocator to show what its heap
+retains; on CUDA torch.cuda.max_memory_allocated), one case at a time. Prints one JSON line per
 case as it finishes, then a Markdown table. The paper's conditions: batch 1, horizon 10, 2 context
 frames, 64x64, fp32. A paper-preset case on CPU takes minutes and 3-6 GB of RAM.
 """
@@ -33,15 +34,20 @@ from profiling.step import PAPER_CONDITIONS, StepProfile, profile_step  # noqa: 
 def markdown(results: list[StepProfile], device: str) -> str:
     lines = [
         f"| K | variant | estimate (GB) | measured (GB) | estimate / measured | step growth: estimate | "
-        f"measured | measured by ({device}) |",
-        "|---|---|---|---|---|---|---|---|",
+        f"measured | measured by ({device}) | default allocator (GB) | heap retained (GB) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p in results:
         m = p.measured or {}
         grow = p.peak_bytes - p.start_bytes
         lines.append(
             f"| {p.modules} | {p.variant} | {p.peak_bytes / GB:.3f} | {m['peak_bytes'] / GB:.3f} | "
-            f"{p.ratio:.3f} | {grow / GB:.3f} | {m['growth_bytes'] / GB:.3f} | {m['source']} |"
+            f"{p.ratio:.3f} | {grow / GB:.3f} | {m['growth_bytes'] / GB:.3f} | {m['source']} | "
+            + (
+                f"{m['default_allocator']['peak_bytes'] / GB:.3f} | {m['heap_retained_bytes'] / GB:.3f} |"
+                if "default_allocator" in m
+                else "- | - |"
+            )
         )
     return "\n".join(lines)
 

@@ -44,7 +44,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="estimate",
         help="estimate: the step under FakeTensorMode, nothing allocated (default); measure: the estimate "
         "beside an independent measure of the same step, run for real in a fresh process, one at a time "
-        "(CPU: peak anonymous RSS from /proc; CUDA: torch.cuda.max_memory_allocated, reserved beside it)",
+        "(CPU: peak anonymous RSS from /proc with glibc's mmap threshold at 1 MiB, then with the default "
+        "allocator to show what its heap retains; CUDA: torch.cuda.max_memory_allocated, reserved beside it)",
     )
     p.add_argument(
         "--device",

@@ -16,6 +16,14 @@ state it starts with), and `peak_bytes`, its peak over baseline 0 (the state inc
 the estimate's peak, which counts parameters, gradients and optimizer state too). On CUDA the same
 order with `torch.cuda.max_memory_allocated` (and `max_memory_reserved` beside it), over
 `memory_allocated` at each baseline.
+
+On CPU the child runs twice. First with glibc's mmap threshold fixed at 1 MiB
+(`MALLOC_MMAP_THRESHOLD_`): every tensor of 1 MiB or more is then mapped on its own and unmapped when
+freed, so RSS follows what the step holds, the figure the estimate is compared with. Then with the
+default allocator, whose dynamic threshold (up to 32 MiB) keeps freed activations below it in the heap:
+what a training process really occupies. The difference is reported as `heap_retained_bytes` (0.7 GB
+at paper K = 1), memory no tensor holds, so no estimate of tensors can contain it. Training stages keep
+the default allocator: the fixed threshold made a demo step 1.7x slower (1.24 s against 0.74 s).
 """
 
 from __future__ import annotations
@@ -36,6 +44,8 @@ from ghvae.model import StepOptions
 from profiling.step import Conditions, Variant
 
 REPO = Path(__file__).resolve().parents[1]
+MMAP_THRESHOLD_BYTES = 1 << 20
+_MALLOC_ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_", "MALLOC_ARENA_MAX")
 
 
 def _dtype(name: str | None) -> torch.dtype | None:
@@ -141,12 +151,28 @@ def measure_step(config: ModelConfig, variant: Variant, conditions: Conditions) 
 def measure_in_fresh_process(
     config: ModelConfig, variant: Variant, conditions: Conditions, threads: int | None = None
 ) -> dict[str, Any]:
-    """`measure_step` in a new interpreter (nothing of this process's memory in its figures)."""
+    """`measure_step` in a new interpreter (nothing of this process's memory in its figures); on CPU
+    once with a 1 MiB mmap threshold and once with the default allocator (module docstring)."""
     case = encode_case(config, variant, conditions, threads or torch.get_num_threads())
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+    label = f"{variant.name} at K = {config.num_modules}"
+    if conditions.device == "cuda":
+        return _run_child(case, {}, label)
+    result = _run_child(case, {"MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD_BYTES)}, label)
+    default = _run_child(case, {}, label)
+    return result | {
+        "malloc_mmap_threshold_bytes": MMAP_THRESHOLD_BYTES,
+        "default_allocator": {
+            key: default[key] for key in ("peak_bytes", "growth_bytes", "setup_baseline_bytes")
+        },
+        "heap_retained_bytes": default["peak_bytes"] - result["peak_bytes"],
     }
+
+
+def _run_child(case: dict[str, Any], malloc_env: dict[str, str], label: str) -> dict[str, Any]:
+    """One `python -m profiling.measure` child; glibc's tunables are exactly `malloc_env`."""
+    env = {key: value for key, value in os.environ.items() if key not in _MALLOC_ENV}
+    env |= malloc_env
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
     done = subprocess.run(
         [sys.executable, "-m", "profiling.measure"],
         input=json.dumps(case),
@@ -157,7 +183,7 @@ def measure_in_fresh_process(
     )
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-        raise GhvaeError(f"measuring {variant.name} at K = {config.num_modules} failed: {last}")
+        raise GhvaeError(f"measuring {label} failed: {last}")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 

@@ -17,6 +17,7 @@ import torch
 
 from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
+from profiling.measure import MMAP_THRESHOLD_BYTES
 from profiling.step import (
     PAPER_CONDITIONS,
     VARIANTS,
@@ -126,6 +127,15 @@ def _measured_dict(p: StepProfile) -> dict[str, Any]:
         "estimate_over_measured": p.ratio,
         "estimate_growth_gb": (p.peak_bytes - p.start_bytes) / GB,
         "measured_growth_gb": m["growth_bytes"] / GB,
+        "measured_malloc_mmap_threshold_bytes": m.get("malloc_mmap_threshold_bytes"),
+        **(
+            {
+                "default_allocator_measured_gb": m["default_allocator"]["peak_bytes"] / GB,
+                "heap_retained_gb": m["heap_retained_bytes"] / GB,
+            }
+            if "default_allocator" in m
+            else {}
+        ),
         "measured": m,
     }
 
@@ -374,30 +384,44 @@ def format_table(rows: list[Row], conditions: Conditions, title: str = "") -> st
 
 
 def format_comparison(rows: list[Row]) -> str:
-    """Mode measure: each profiled step's estimate beside its independent measure, and their ratio."""
+    """Mode measure: each profiled step's estimate beside its independent measure, and their ratio; on
+    CPU also the default allocator's peak and what its heap keeps beyond the step's tensors."""
     unit, scale = _unit(rows)
-    sources = sorted({p.measured["source"] for r in rows for p in r.profiles.values() if p.measured})
+    measured = [
+        (r.modules, n, p) for r in rows for n, p in r.profiles.items() if n not in r.shared and p.measured
+    ]
+    sources = sorted({p.measured["source"] for _, _, p in measured})
+    heap = all("default_allocator" in p.measured for _, _, p in measured)
     lines = [
         f"estimate vs independent measure ({unit}); measure: {', '.join(sources)} of the step in a fresh "
         "process (profiling/measure.py). peak: over the process after imports (parameters, gradients and "
         "optimizer state included, as in the estimate); growth: over the process after setup and a "
         "warm-up step (what the profiled step adds)",
     ]
+    if heap:
+        lines.append(
+            f"measured with glibc's mmap threshold at {MMAP_THRESHOLD_BYTES >> 20} MiB (freed tensors go back "
+            "to the kernel); default alloc: the same step with the default allocator, which keeps freed "
+            "activations in its heap; retained: the difference, memory no tensor holds"
+        )
     head = (
         f"{'K':>2} {'variant':<13} {'estimate':>9} {'measured':>9} {'est/meas':>8} "
         f"{'est grow':>9} {'meas grow':>9} {'est/meas':>8}"
-    )
+    ) + (f" {'default':>9} {'retained':>9}" if heap else "")
     lines += [head, "-" * len(head)]
-    for row in rows:
-        for name, p in row.profiles.items():
-            if name in row.shared or not p.measured:
-                continue
-            m, grow = p.measured, p.peak_bytes - p.start_bytes
-            grow_ratio = grow / m["growth_bytes"] if m["growth_bytes"] > 0 else float("nan")
-            lines.append(
-                f"{row.modules:>2} {name:<13} {_cell(p.peak_bytes, scale, 9)} {_cell(m['peak_bytes'], scale, 9)} "
-                f"{p.ratio:>8.3f} {_cell(grow, scale, 9)} {_cell(m['growth_bytes'], scale, 9)} {grow_ratio:>8.3f}"
+    for modules, name, p in measured:
+        m, grow = p.measured, p.peak_bytes - p.start_bytes
+        grow_ratio = grow / m["growth_bytes"] if m["growth_bytes"] > 0 else float("nan")
+        line = (
+            f"{modules:>2} {name:<13} {_cell(p.peak_bytes, scale, 9)} {_cell(m['peak_bytes'], scale, 9)} "
+            f"{p.ratio:>8.3f} {_cell(grow, scale, 9)} {_cell(m['growth_bytes'], scale, 9)} {grow_ratio:>8.3f}"
+        )
+        if heap:
+            line += (
+                f" {_cell(m['default_allocator']['peak_bytes'], scale, 9)}"
+                f" {_cell(m['heap_retained_bytes'], scale, 9)}"
             )
+        lines.append(line)
     return "\n".join(lines)
 
 

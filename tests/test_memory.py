@@ -271,8 +271,16 @@ def test_measure_mode_sets_the_estimate_beside_a_fresh_process_measure(
         variant["peak_gb"] / variant["measured_gb"], rel=1e-3
     )
     assert variant["estimate_over_measured"] != 1.0  # not the tracker's own figure
+    # measured with a 1 MiB mmap threshold, and again with the default allocator for what its heap keeps
+    assert measured["malloc_mmap_threshold_bytes"] == 2**20
+    default = measured["default_allocator"]
+    assert default["peak_bytes"] > 0 and default["setup_baseline_bytes"] > 0
+    assert measured["heap_retained_bytes"] == default["peak_bytes"] - measured["peak_bytes"]
+    assert variant["heap_retained_gb"] == pytest.approx(measured["heap_retained_bytes"] / 1e9)
     assert main([*argv, "--device", "cpu"]) == 0
-    assert "estimate vs independent measure" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "estimate vs independent measure" in out and "mmap threshold at 1 MiB" in out
+    assert "retained" in out
 
 
 @pytest.mark.parametrize("plan", sorted(Path("jobs").glob("*.yaml")), ids=lambda p: p.stem)
