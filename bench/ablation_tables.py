@@ -1,4 +1,4 @@
-"""The README's ablation tables from a finished `ghvae submit jobs/ablations.yaml` sweep.
+"""The ablation tables of docs/ablations.md from a finished `ghvae submit jobs/ablations.yaml` sweep.
 
     uv run python bench/ablation_tables.py [--runs-dir runs] [--name ablations]
 

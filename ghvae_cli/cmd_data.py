@@ -58,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument(
         "--action-stats",
         help="goal: record this dataset's action statistics for planning (default: the explore policy's, "
-        "as the README's references used)",
+        "as docs/evaluation.md's references used)",
     )
     c.add_argument("--resolution", type=int, default=64)
     c.add_argument("--camera", default=None, help="camera name (default: the environment's)")

@@ -169,8 +169,8 @@ def plan_settings(args: argparse.Namespace, tasks: list[Any]) -> Any:
         if other:
             warnings.warn(
                 f"{args.tasks} was calibrated for goal episodes of {frames} frames, but holds episodes of "
-                f"{other} frames: the README's reference rates need `ghvae collect --policy goal` at its "
-                "default --steps",
+                f"{other} frames: docs/evaluation.md's reference rates need `ghvae collect --policy goal` "
+                "at its default --steps",
                 stacklevel=2,
             )
     return settings

@@ -1,4 +1,4 @@
-# The paper's ablations on our data (README, "Ablations"): one sweep sharing the demo's data, goal
+# The paper's ablations on our data (docs/ablations.md): one sweep sharing the demo's data, goal
 # tasks and -- through job keys -- its greedy stages 1 and 2, so after `make demo` only the rest runs.
 # Every member trains 900 steps of batch 4 before any fine-tuning:
 #   greedy:   greedy K = 1..3 (500 + 2 x 200 steps; Ablation 1, every stage scored), then 200 steps of

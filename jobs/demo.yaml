@@ -1,4 +1,4 @@
-# The main job: what `make demo` runs on a fresh machine (minutes on 2 CPU cores; the README has the
+# The main job: what `make demo` runs on a fresh machine (minutes on 2 CPU cores; docs/demo.md has the
 # measured time). Collect tabletop-push exploration data and goal tasks -> greedy stages K = 1, 2 (each
 # its own process, stage 2 on the frozen encoder's feature cache, teacher-forced as in the paper)
 # -> end-to-end fine-tuning on the model's own rollouts -> video metrics of every stage beside
@@ -37,7 +37,7 @@ evaluations:
     collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
     trials: 8
     sequences: 64        # the paper samples 140 a re-plan; 64 keeps the demo within 15 minutes
-    max_steps: 20        # the paper runs 50; at 20 the references solve more (README, Evaluation)
+    max_steps: 20        # the paper runs 50; at 20 the references solve more (docs/evaluation.md)
     references: [oracle, random]
 resources:
   backend: local

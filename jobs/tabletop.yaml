@@ -1,9 +1,10 @@
-# A model that plans (README, "A plan that plans"): about an hour on 2 CPU cores, end to end through
-# the orchestrator. 300 exploration episodes; greedy stages K = 1, 2 trained longer than the demo's (K = 2: a
-# re-plan costs less than at K = 3, and K = 3 scored within noise of K = 2 in the demo's tests);
-# end-to-end fine-tuning on the model's own rollouts; then visual-foresight planning on the README's 59
-# reference tasks (two draws of goal episodes: 20 of seed 1000, 40 of seed 2000), beside the simulator
-# oracle and random actions on the same tasks, with the paper's random shooting (140 x 10, 20 steps).
+# A model that plans (docs/evaluation.md, "A plan that plans"): about an hour on 2 CPU cores, end to end
+# through the orchestrator. 300 exploration episodes; greedy stages K = 1, 2 trained longer than the demo's
+# (K = 2: a re-plan costs less than at K = 3, and K = 3 scored within noise of K = 2 in the demo's tests);
+# end-to-end fine-tuning on the model's own rollouts; then visual-foresight planning on the 59 reference
+# tasks of docs/evaluation.md (two draws of goal episodes: 20 of seed 1000, 40 of seed 2000), beside the
+# simulator oracle and random actions on the same tasks, with the paper's random shooting (140 x 10, 20
+# steps).
 name: tabletop
 seed: 0
 dataset:

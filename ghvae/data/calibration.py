@@ -1,18 +1,18 @@
 """The planning calibration a goal task set records, and the settings `ghvae eval plan` resolves from it.
 
-The README's reference rows (oracle and random actions on goal tasks) were measured on 12-step goal
-episodes, with 20 actions a trial and actions sampled from the statistics of the demo's exploration data.
-Those settings belong to the tasks, not to the user's memory: `ghvae collect --policy goal` writes them
-into meta/ghvae.json ("planning"), and `eval plan` takes each setting from, in order, an explicit flag,
+The reference rows of docs/evaluation.md (oracle and random actions on goal tasks) were measured on 12-step
+goal episodes, with 20 actions a trial and actions sampled from the statistics of the demo's exploration
+data. Those settings belong to the tasks, not to the user's memory: `ghvae collect --policy goal` writes
+them into meta/ghvae.json ("planning"), and `eval plan` takes each setting from, in order, an explicit flag,
 `--paper` (the paper's 50 actions a trial), the model's own training statistics (a checkpoint's actions),
 the task set's record, and last the settings of task sets collected before the record existed (50 actions,
 uniform actions).
 
 The recorded action statistics are those of the exploration policy, replayed at collection without
-rendering: the training split of the demo's exploration data (jobs/demo.yaml: 120 episodes of 20 steps,
-seed 0), i.e. exactly what `--action-stats runs/data/tabletop-push-explore` gives, so the short commands
-repeat the README's numbers. `ghvae collect --policy goal --action-stats DATASET` records another
-dataset's statistics instead.
+rendering: the training split of the demo's exploration data (jobs/demo.yaml: 120 episodes of 20 steps, seed
+0), i.e. exactly what `--action-stats runs/data/tabletop-push-explore` gives, so the short commands repeat
+docs/evaluation.md's numbers. `ghvae collect --policy goal --action-stats DATASET` records another dataset's
+statistics instead.
 """
 
 from __future__ import annotations

@@ -268,7 +268,7 @@ def collect_dataset(
         if problem is not None and policy == "goal":
             raise DataError(
                 f"the scripted goal policy cannot drive {env}: {problem}. Name the missing parts with "
-                "--env-kwarg (see the README's Data section), or use --policy explore (random actions)"
+                "--env-kwarg (see docs/data.md), or use --policy explore (random actions)"
             )
         if problem is not None:
             warnings.warn(

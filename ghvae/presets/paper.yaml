@@ -3,7 +3,7 @@
 # equal parameter count. method.md: with channels doubling per module the top module would hold ~75% of
 # the parameters and greedy training would save little memory. Equal width, few wide residual blocks
 # (module 1 has one more, for the 3-channel convolutions it lacks); `ghvae memory --preset paper`
-# reproduces the paper's end-to-end vs greedy memory table with it (README).
+# reproduces the paper's end-to-end vs greedy memory table with it (docs/memory.md).
 kind: ghvae
 resolution: 64
 action_dim: 4
