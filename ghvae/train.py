@@ -12,7 +12,6 @@ import json
 import math
 import shutil
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -461,14 +460,3 @@ def _truncate_metrics(path: Path, step: int) -> None:
         line for line in path.read_text().splitlines() if line and json.loads(line).get("step", 0) <= step
     ]
     atomic_write_text(path, "".join(line + "\n" for line in kept))
-
-
-def main_stage_process(config_path: Path) -> int:
-    """What a stage process runs: read the job, train, report. Exit codes: 0 done, 3 cancelled, 2 error."""
-    try:
-        result = train_stage(StageConfig.from_file(config_path))
-    except StageCancelled as error:
-        print(f"stage cancelled: {error}", file=sys.stderr)
-        return 3
-    print(json.dumps({"result": result}))
-    return 0

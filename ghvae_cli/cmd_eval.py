@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -149,26 +150,54 @@ def load_planning_tasks(source: str, min_move: float | None) -> list[Any]:
     return list(load_tasks(source, **kwargs))
 
 
-def plan_settings(args: argparse.Namespace, tasks: list[Any]) -> Any:
+@dataclass(frozen=True)
+class PlanEvaluation:
+    """One `ghvae eval plan`: the command's flags, or an `eval-plan` job's spec (`ghvae_cli.jobs`)."""
+
+    tasks: str
+    planner: Any  # ghvae.planning.planners.PlannerConfig
+    checkpoint: str | None = None  # a checkpoint or run directory ...
+    model: str | None = None  # ... or a reference: "oracle" | "random"
+    env: str | None = None
+    trials: int | None = None
+    seed: int = 0
+    max_steps: int | None = None
+    paper: bool = False
+    action_stats: str | None = None
+    tolerance: float = 0.03
+    min_move: float | None = None
+    context: int | None = None
+    resolution: int | None = None
+    goal: str = "stored"
+    workers: int | None = None
+    record: Path | None = None
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> PlanEvaluation:
+        names = [f.name for f in fields(cls) if f.name != "planner"]
+        return cls(planner=planner_config_from_args(args), **{name: getattr(args, name) for name in names})
+
+
+def plan_settings(request: PlanEvaluation, tasks: list[Any]) -> Any:
     """Trial length and action statistics: flags, --paper, the model's own, the task set's calibration."""
     import warnings
 
     from ghvae.data.calibration import read_calibration, resolve_plan_settings
 
     settings = resolve_plan_settings(
-        tasks=args.tasks,
-        checkpoint=args.checkpoint is not None,
-        max_steps=args.max_steps,
-        action_stats=args.action_stats,
-        paper=args.paper,
+        tasks=request.tasks,
+        checkpoint=request.checkpoint is not None,
+        max_steps=request.max_steps,
+        action_stats=request.action_stats,
+        paper=request.paper,
     )
-    record = read_calibration(args.tasks)
+    record = read_calibration(request.tasks)
     if record is not None:
         frames = int(record["episode_steps"]) + 1
         other = sorted({t.length for t in tasks if t.length != frames})
         if other:
             warnings.warn(
-                f"{args.tasks} was calibrated for goal episodes of {frames} frames, but holds episodes of "
+                f"{request.tasks} was calibrated for goal episodes of {frames} frames, but holds episodes of "
                 f"{other} frames: docs/evaluation.md's reference rates need `ghvae collect --policy goal` "
                 "at its default --steps",
                 stacklevel=2,
@@ -177,44 +206,51 @@ def plan_settings(args: argparse.Namespace, tasks: list[Any]) -> Any:
 
 
 def plan_command(args: argparse.Namespace) -> int:
+    result, settings = evaluate_plan(PlanEvaluation.from_args(args))
+    _emit(result, args, lambda r: f"{plan_summary(r)}\n{settings.summary()}")
+    return 0
+
+
+def evaluate_plan(request: PlanEvaluation) -> tuple[dict[str, Any], Any]:
+    """Planning trials of a checkpoint or a reference: the result, and the settings it used."""
     import os
 
     # Mesa's software rasteriser would start a thread per core for each 64x64 frame; one is faster here.
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from ghvae.evaluation import PlanSpec, evaluate_planning, resolve_checkpoint
 
-    if (args.checkpoint is None) == (args.model is None):
+    if (request.checkpoint is None) == (request.model is None):
         raise GhvaeError("give either a checkpoint/run directory or --model oracle|random (exactly one)")
-    model = args.model if args.model is not None else str(resolve_checkpoint(args.checkpoint))
-    planner = planner_config_from_args(args)
-    tasks = load_planning_tasks(args.tasks, args.min_move)
+    model = request.model if request.model is not None else str(resolve_checkpoint(request.checkpoint))
+    tasks = load_planning_tasks(request.tasks, request.min_move)
     if not tasks:
-        raise GhvaeError(f"{args.tasks} holds no goal task (no episode in which an object moved far enough)")
-    env = args.env or tasks[0].env
-    settings = plan_settings(args, tasks)
+        raise GhvaeError(
+            f"{request.tasks} holds no goal task (no episode in which an object moved far enough)"
+        )
+    env = request.env or tasks[0].env
+    settings = plan_settings(request, tasks)
     spec = PlanSpec(
         model=model,
         env=env,
-        planner=planner,
-        seed=args.seed,
+        planner=request.planner,
+        seed=request.seed,
         max_steps=settings.max_steps,
-        tolerance=args.tolerance,
-        context=args.context,
-        resolution=args.resolution,
+        tolerance=request.tolerance,
+        context=request.context,
+        resolution=request.resolution,
         action_stats=settings.action_stats,
-        record_dir=str(args.record) if args.record else None,
-        goal=args.goal,
+        record_dir=str(request.record) if request.record else None,
+        goal=request.goal,
     )
-    result = evaluate_planning(spec, tasks, trials=args.trials, workers=args.workers)
-    result["tasks"] = str(args.tasks)
+    result = evaluate_planning(spec, tasks, trials=request.trials, workers=request.workers)
+    result["tasks"] = str(request.tasks)
     result["settings"] = settings.to_dict()
-    if args.checkpoint is not None:
-        result["source"] = str(args.checkpoint)
-    _emit(result, args, lambda r: f"{_plan_summary(r)}\n{settings.summary()}")
-    return 0
+    if request.checkpoint is not None:
+        result["source"] = str(request.checkpoint)
+    return result, settings
 
 
-def _plan_summary(r: dict[str, Any]) -> str:
+def plan_summary(r: dict[str, Any]) -> str:
     from ghvae.evaluation import model_label
 
     env = "" if r["env_success_rate"] is None else f", env success {r['env_success_rate']:.0%}"
@@ -255,41 +291,69 @@ def open_video_dataset(
 
 
 def video_command(args: argparse.Namespace) -> int:
+    grid_dir = args.grid_dir or (args.out.parent if args.out else Path("."))
+    result = evaluate_video_checkpoint(
+        args.checkpoint,
+        args.dataset,
+        samples=args.samples,
+        windows=args.windows,
+        horizon=args.horizon,
+        context=args.context,
+        split=args.split,
+        image_key=args.image_key,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        grid_dir=Path(grid_dir),
+    )
+    _emit(result, args, video_summary)
+    return 0
+
+
+def evaluate_video_checkpoint(
+    checkpoint: str,
+    dataset_name: str,
+    *,
+    samples: int,
+    windows: int,
+    horizon: int,
+    context: int | None,
+    split: str = "val",
+    image_key: str | None = None,
+    batch_size: int = 8,
+    seed: int = 0,
+    grid_dir: Path,
+) -> dict[str, Any]:
+    """`ghvae eval video` and the `eval-video` job: metrics of a checkpoint over held-out windows."""
     from ghvae.evaluation import checkpoint_context, load_checkpoint
     from ghvae.video_eval import evaluate_video
 
-    model, manifest, path = load_checkpoint(args.checkpoint)
-    context = checkpoint_context(manifest, args.context)
-    resolution = int(model.config.resolution)
+    model, manifest, path = load_checkpoint(checkpoint)
+    context = checkpoint_context(manifest, context)
     dataset = open_video_dataset(
-        args.dataset,
-        resolution=resolution,
+        dataset_name,
+        resolution=int(model.config.resolution),
         context=context,
-        horizon=args.horizon,
-        split=args.split,
-        image_key=args.image_key,
+        horizon=horizon,
+        split=split,
+        image_key=image_key,
     )
-    grid_dir = args.grid_dir or (args.out.parent if args.out else Path("."))
     stem = f"video-{path.parent.name}-{path.name}" if path.name == "model" else f"video-{path.name}"
     result = evaluate_video(
         model,
         dataset,
         context=context,
-        samples=args.samples,
-        windows=args.windows,
-        batch_size=args.batch_size,
-        seed=args.seed,
-        grid_path=Path(grid_dir) / f"{stem}.png",
-        gif_path=Path(grid_dir) / f"{stem}.gif",
+        samples=samples,
+        windows=windows,
+        batch_size=batch_size,
+        seed=seed,
+        grid_path=grid_dir / f"{stem}.png",
+        gif_path=grid_dir / f"{stem}.gif",
     )
-    result.update(
-        {"model": str(path), "dataset": args.dataset, "split": args.split, "source": args.checkpoint}
-    )
-    _emit(result, args, _video_summary)
-    return 0
+    result.update({"model": str(path), "dataset": dataset_name, "split": split, "source": checkpoint})
+    return result
 
 
-def _video_summary(r: dict[str, Any]) -> str:
+def video_summary(r: dict[str, Any]) -> str:
     lines = [
         f"{r['windows']} windows, best of {r['samples']}: PSNR {r['psnr']:.2f} ± {r['psnr_stderr']:.2f} dB, "
         f"SSIM {r['ssim']:.3f} ± {r['ssim_stderr']:.3f}"

@@ -167,9 +167,9 @@ def schedule_command(args: argparse.Namespace) -> int:
 
 def run_job_command(args: argparse.Namespace) -> int:
     from ghvae_cli.cmd_train import leave_rank
-    from orchestrator.worker import main
+    from ghvae_cli.jobs import run_job
 
-    return leave_rank(main(args.job))
+    return leave_rank(run_job(args.job))
 
 
 def _duration(job: dict) -> float | None:

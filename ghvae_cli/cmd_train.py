@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -20,9 +21,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def train_stage_command(args: argparse.Namespace) -> int:
-    from ghvae.train import main_stage_process
+    """The same stage and exit codes as a plan's `train` job (ghvae_cli.jobs), from a hand-written config."""
+    from ghvae.train import StageConfig, train_stage
+    from ghvae_cli.jobs import exit_code
 
-    return leave_rank(main_stage_process(args.config))
+    def body() -> None:
+        print(json.dumps({"result": train_stage(StageConfig.from_file(args.config))}))
+
+    return leave_rank(exit_code(body))
 
 
 def leave_rank(code: int) -> int:

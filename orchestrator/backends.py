@@ -19,6 +19,10 @@ from typing import Any, Protocol
 from ghvae.cores import available_cores
 from ghvae.errors import GhvaeError
 
+# What a job process's exit code tells the scheduler (besides 0 done, 2 a user error, else a crash).
+EXIT_CANCELLED = 3  # stopped at a checkpoint; resume continues it
+EXIT_INVALID_INPUT = 4  # an input it depends on (a feature cache) is invalid; the scheduler rebuilds it
+
 
 def job_argv(kind: str, job_file: Path, processes: int = 1) -> list[str]:
     """The worker command for a job: `ghvae run-job`, under torchrun when a stage has several processes."""

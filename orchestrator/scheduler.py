@@ -23,7 +23,15 @@ import yaml
 from ghvae.cores import available_cores
 from ghvae.errors import GhvaeError
 from ghvae.fileio import atomic_write_json
-from orchestrator.backends import Backend, Handle, check_backend, job_argv, make_backend
+from orchestrator.backends import (
+    EXIT_CANCELLED,
+    EXIT_INVALID_INPUT,
+    Backend,
+    Handle,
+    check_backend,
+    job_argv,
+    make_backend,
+)
 from orchestrator.jobs import Job, expand, final_job, resolve
 from orchestrator.plan import Plan, load_plan, validate_plan_mapping
 from orchestrator.store import (
@@ -34,7 +42,6 @@ from orchestrator.store import (
     job_process_alive,
     lease_holder,
 )
-from orchestrator.worker import EXIT_CANCELLED, EXIT_INVALID_INPUT
 
 EXIT_UNKNOWN = -1  # an adopted process ended; not our child, so its exit status is not known
 CANCEL_WAIT_SECONDS = 120.0  # how long `ghvae cancel` waits for a scheduler-less run's stages to stop
@@ -372,11 +379,7 @@ class Scheduler:
             "finetune",
         ):  # the stage's config, readable by people and `ghvae memory RUN`
             (work / "stage.yaml").write_text(yaml.safe_dump({**spec, "output": str(work)}))
-        argv = (
-            command_argv(job["kind"], spec, work)
-            if job["kind"].startswith("eval") or job["kind"] == "report"
-            else job_argv(job["kind"], job_file, job["processes"])
-        )
+        argv = job_argv(job["kind"], job_file, job["processes"])
         if run_id not in self._plans:
             self._plans[run_id] = run_plan(self.store, run_id)
         plan = self._plans[run_id]
@@ -457,75 +460,6 @@ class Scheduler:
                 self.store.set_job(running.run_id, running.job["id"], last_metrics=metrics)
                 shown = " ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k in ("step", "loss", "mse"))
                 self.say(f"[{running.run_id}] {running.job['id']}: {shown}")
-
-
-def dataset_argument(data: dict[str, Any]) -> str:
-    """The `--dataset` of `ghvae eval video` for a stage's data spec."""
-    if data["kind"] == "synthetic":
-        fields = {k: data[k] for k in ("episodes", "episode_length", "seed") if k in data}
-        return "synthetic:" + ",".join(f"{k}={v}" for k, v in fields.items())
-    return str(data["source"])
-
-
-def command_argv(kind: str, spec: dict[str, Any], work: Path) -> list[str]:
-    """Evaluations and the report run as their own `ghvae` commands (they write result.json via --out)."""
-    out = ["--out", str(work / "result.json")]
-    ghvae = [sys.executable, "-m", "ghvae_cli.main"]
-    if kind == "report":
-        return [*ghvae, "report", spec["run"], "--runs-dir", spec["runs_dir"], *out]
-    if kind == "eval-video":
-        data = spec["data"]
-        argv = [
-            *ghvae,
-            "eval",
-            "video",
-            spec["checkpoint"],
-            "--dataset",
-            dataset_argument(data),
-            "--samples",
-            str(spec["samples"]),
-            "--windows",
-            str(spec["windows"]),
-            "--horizon",
-            str(data["horizon"]),
-            "--context",
-            str(data["context"]),
-            "--seed",
-            str(spec["seed"]),
-            "--grid-dir",
-            str(work),
-            *out,
-        ]
-        return argv + (["--image-key", data["image_key"]] if data.get("image_key") else [])
-    model = ["--model", spec["model"]] if spec["model"] in ("oracle", "random") else [spec["model"]]
-    argv = [
-        *ghvae,
-        "eval",
-        "plan",
-        *model,
-        "--env",
-        spec["env"],
-        "--tasks",
-        spec["tasks"],
-        "--trials",
-        str(spec["trials"]),
-        "--planner",
-        spec["planner"],
-        "--samples",
-        str(spec["sequences"]),
-        "--seed",
-        str(spec["seed"]),
-        "--record",
-        str(work / "record"),
-        *out,
-    ]
-    if spec["model"] in ("oracle", "random") and spec.get("action_stats"):
-        argv += ["--action-stats", spec["action_stats"]]  # the training data's action distribution
-    if spec.get("hold"):
-        argv.append("--hold")
-    if spec.get("max_steps") is not None:
-        argv += ["--max-steps", str(spec["max_steps"])]
-    return argv
 
 
 def last_metrics(work: Path) -> dict[str, Any] | None:

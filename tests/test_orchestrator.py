@@ -194,7 +194,7 @@ def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_f
 ) -> None:
     from ghvae.config import load_model_config
     from ghvae.train import StageConfig, train_stage
-    from orchestrator.worker import cache
+    from ghvae_cli.jobs import cache
 
     data = {
         "kind": "synthetic",
@@ -505,8 +505,8 @@ def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
 
 
 def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp_path: Path) -> None:
+    from ghvae_cli.jobs import plan_evaluation
     from orchestrator.jobs import expand
-    from orchestrator.scheduler import command_argv
 
     evaluation = {
         "kind": "plan",
@@ -515,23 +515,23 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
         "collect_tasks": GOALS,
         "references": ["oracle"],
     }
-    keys, argvs = {}, {}
+    keys, requests = {}, {}
     for hold in (False, True):
         _, [(_, plan)] = load_plan(
             write_plan(tmp_path, f"hold{hold}", evaluations=[{**evaluation, "hold": hold}])
         )
         job = next(j for j in expand(plan) if j.id == "eval-plan-1-oracle")
-        keys[hold], argvs[hold] = job.key, command_argv("eval-plan", job.spec, tmp_path)
-    assert "--hold" in argvs[True] and "--hold" not in argvs[False] and keys[True] != keys[False]
+        keys[hold], requests[hold] = job.key, plan_evaluation(job.spec, tmp_path)
+    assert requests[True].planner.hold and not requests[False].planner.hold and keys[True] != keys[False]
 
 
 def test_a_plan_evaluation_without_max_steps_leaves_the_trial_length_to_the_task_set(tmp_path: Path) -> None:
+    from ghvae_cli.jobs import plan_evaluation
     from orchestrator.jobs import expand
-    from orchestrator.scheduler import command_argv
 
     goals = {k: v for k, v in GOALS.items() if k != "steps"}
     evaluation = {"kind": "plan", "env": "tabletop-push", "tasks": str(tmp_path / "goals")}
-    argvs = {}
+    requests = {}
     for max_steps in (None, 50):
         chosen = {"max_steps": max_steps} if max_steps else {}
         path = write_plan(
@@ -540,9 +540,9 @@ def test_a_plan_evaluation_without_max_steps_leaves_the_trial_length_to_the_task
         _, [(_, plan)] = load_plan(path)
         jobs = {j.id: j for j in expand(plan)}
         assert jobs["tasks-1"].spec["steps"] == 12  # goal episodes default to the calibrated length
-        argvs[max_steps] = command_argv("eval-plan", jobs["eval-plan-1-checkpoint"].spec, tmp_path)
-    assert "--max-steps" not in argvs[None]  # `eval plan` takes the task set's calibration (20)
-    assert argvs[50][argvs[50].index("--max-steps") + 1] == "50"
+        requests[max_steps] = plan_evaluation(jobs["eval-plan-1-checkpoint"].spec, tmp_path)
+    assert requests[None].max_steps is None  # `eval plan` takes the task set's calibration (20)
+    assert requests[50].max_steps == 50
 
 
 def test_read_commands_never_create_a_runs_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
