@@ -13,12 +13,12 @@ import math
 import shutil
 import signal
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
+from pydantic import Field
 from torch import nn
 
 from ghvae.build import build_model, model_parts
@@ -33,59 +33,38 @@ from ghvae.distributed import (
     replicas_identical,
     shutdown,
 )
-from ghvae.errors import GhvaeError, NonFiniteLossError, check_known_fields
+from ghvae.errors import GhvaeError, NonFiniteLossError
 from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import StepPeak, peak_memory
 from ghvae.model import GHVAE, StepOptions
 from ghvae.precision import autocast_dtype
 from ghvae.progress import StepProgress
 from ghvae.sources import open_dataset
-
-MODES = ("greedy", "e2e")
-LR_SCHEDULES = ("constant", "cosine")
+from ghvae.specs import TrainingSpec
 
 
 class StageCancelled(GhvaeError):
     """SIGTERM/SIGINT arrived; the stage saved a checkpoint and stopped, to be resumed later."""
 
 
-@dataclass
-class StageConfig:
+class StageConfig(TrainingSpec):
+    """One stage as its process runs it: a plan's stage fields (`TrainingSpec`, same bounds), where it
+    reads and writes, and which modules it trains. Validated at construction, from a plan or by hand."""
+
     output: str  # the stage's directory: checkpoints/, model/, metrics.jsonl, result.json
     model: dict[str, Any]  # a ModelConfig as a mapping (the full K of this stage)
     data: dict[str, Any]  # see ghvae.sources.open_dataset
-    mode: str = "greedy"  # "greedy": train module K, modules below frozen; "e2e": all modules
+    mode: Literal["greedy", "e2e"] = "greedy"  # greedy: train module K, modules below frozen; e2e: all
     init: str | None = None  # checkpoint to start from (stage k-1's model, or greedy weights to fine-tune)
     feature_cache: str | None = None  # cached features of the frozen encoders (greedy stage k > 1)
-    steps: int = 100
-    batch_size: int = 8
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    grad_clip: float = 1.0
     seed: int = 0
-    checkpoint_every: int = 50
-    keep_checkpoints: int = 2
-    log_every: int = 10
-    val_batches: int = 4
+    keep_checkpoints: int = Field(2, ge=1)
+    val_batches: int = Field(4, ge=0)
     device: str = "auto"
-    options: dict[str, Any] = field(default_factory=dict)  # StepOptions fields
-    rollout: bool = False  # train on the model's own rollouts (GHVAE.loss); not with a feature cache
-    lr_schedule: str = "constant"  # "constant", or "cosine": from lr down to lr / 10 over the steps
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StageConfig:
-        check_known_fields(cls, data, "stage config")
-        missing = {"output", "model", "data"} - set(data)
-        if missing:
-            raise GhvaeError(f"stage config: missing field(s) {sorted(missing)}")
-        config = cls(**data)
-        if config.mode not in MODES:
-            raise GhvaeError(f"stage config: mode must be one of {MODES}, got {config.mode!r}")
-        if config.lr_schedule not in LR_SCHEDULES:
-            raise GhvaeError(
-                f"stage config: lr_schedule must be one of {LR_SCHEDULES}, got {config.lr_schedule!r}"
-            )
-        return config
+        return cls.parse(data, "stage config")
 
     def lr_at(self, step: int) -> float:
         """The learning rate of step `step` (0-based): a function of the step alone, so a resumed stage

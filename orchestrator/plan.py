@@ -13,11 +13,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from ghvae.config import load_model_config
 from ghvae.data.calibration import default_steps
 from ghvae.errors import GhvaeError
+from ghvae.specs import Spec, TrainingSpec, format_errors
 
 
 class PlanError(GhvaeError):
@@ -48,11 +49,7 @@ def load_yaml_unique(text: str) -> Any:
 RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class CollectSpec(Strict):
+class CollectSpec(Spec):
     env: str = "tabletop-push"
     episodes: int = Field(100, ge=1)
     steps: int = Field(20, ge=2)
@@ -70,13 +67,13 @@ class CollectSpec(Strict):
         return data
 
 
-class SyntheticSpec(Strict):
+class SyntheticSpec(Spec):
     episodes: int = Field(64, ge=2)
     episode_length: int = Field(20, ge=2)
     seed: int = 0
 
 
-class DatasetSpec(Strict):
+class DatasetSpec(Spec):
     root: str | None = None  # a local LeRobot dataset (collected there if `collect` is given)
     repo_id: str | None = None  # or a dataset already in the local Hub cache (read offline)
     synthetic: SyntheticSpec | None = None  # or synthetic moving shapes (tests, smoke runs)
@@ -108,7 +105,7 @@ class DatasetSpec(Strict):
         return self
 
 
-class ModelSpec(Strict):
+class ModelSpec(Spec):
     preset: str = "demo"
     modules: int = Field(3, ge=1)  # K
     prior: Literal["learned", "uniform"] | None = None
@@ -116,38 +113,25 @@ class ModelSpec(Strict):
     overrides: dict[str, Any] = Field(default_factory=dict)
 
 
-class StageSpec(Strict):
-    steps: int = Field(200, ge=0)
-    batch_size: int = Field(8, ge=1)
-    lr: float = Field(1e-3, gt=0)
-    weight_decay: float = Field(0.0, ge=0)
-    grad_clip: float = Field(1.0, ge=0)
-    checkpoint_every: int = Field(50, ge=1)
-    log_every: int = Field(10, ge=1)
-    options: dict[str, Any] = Field(default_factory=dict)
-    rollout: bool = False  # train on the model's own rollouts (not in a greedy stage reading a feature cache)
-    lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine: from lr to lr / 10 over the steps
-
-
-class StagesSpec(StageSpec):
+class StagesSpec(TrainingSpec):
     # greedy: one stage per module (module k trained with 1..k-1 frozen); end-to-end: one stage training
     # all K modules from scratch (the paper's Ablation 2 baseline, and the only way to train SVG')
     mode: Literal["greedy", "end-to-end"] = "greedy"
-    per_module: dict[int, dict[str, Any]] = Field(default_factory=dict)  # module k -> StageSpec fields
+    per_module: dict[int, dict[str, Any]] = Field(default_factory=dict)  # module k -> TrainingSpec fields
     feature_cache: bool = True
     cache_dtype: Literal["float16", "bfloat16", "float32"] = "float16"
 
-    def for_module(self, k: int) -> StageSpec:
-        base = {name: getattr(self, name) for name in StageSpec.model_fields}
-        return StageSpec(**{**base, **self.per_module.get(k, {})})
+    def for_module(self, k: int) -> TrainingSpec:
+        base = {name: getattr(self, name) for name in TrainingSpec.model_fields}
+        return TrainingSpec(**{**base, **self.per_module.get(k, {})})
 
 
-class FinetuneSpec(StageSpec):
+class FinetuneSpec(TrainingSpec):
     steps: int = Field(100, ge=1)
     lr: float = Field(1e-4, gt=0)
 
 
-class EvalSpec(Strict):
+class EvalSpec(Spec):
     kind: Literal["video", "plan"]
     samples: int = Field(3, ge=1)  # video: best of N samples
     windows: int = Field(64, ge=1)  # video: held-out windows scored
@@ -171,7 +155,7 @@ class EvalSpec(Strict):
         return self
 
 
-class ResourcesSpec(Strict):
+class ResourcesSpec(Spec):
     backend: Literal["local", "ray"] = "local"
     address: str | None = None  # Ray cluster address
     processes_per_stage: int = Field(1, ge=1)  # > 1: the stage runs under torchrun (DDP)
@@ -182,7 +166,7 @@ class ResourcesSpec(Strict):
     device: Literal["auto", "cpu", "cuda"] = "auto"
 
 
-class SweepSpec(Strict):
+class SweepSpec(Spec):
     grid: dict[str, list[Any]] = Field(default_factory=dict)
     members: list[dict[str, Any]] = Field(default_factory=list)
 
@@ -195,7 +179,7 @@ class SweepSpec(Strict):
         return grid
 
 
-class Plan(Strict):
+class Plan(Spec):
     name: str = "run"
     seed: int = 0
     dataset: DatasetSpec
@@ -216,19 +200,6 @@ class Plan(Strict):
                 "starting with a letter or digit, at most 64 characters"
             )
         return name
-
-
-def _format_errors(source: str, error: ValidationError, prefix: str = "") -> str:
-    """One line: the file, then each bad field's path and what is wrong with it."""
-    problems = []
-    for item in error.errors():
-        path = ".".join([*([prefix] if prefix else []), *(str(part) for part in item["loc"])])
-        path = path or "(top level)"
-        message = item["msg"].removeprefix("Value error, ")
-        if item["type"] == "extra_forbidden":
-            message = "unknown key (check its spelling and nesting)"
-        problems.append(f"{path}: {message}")
-    return f"{source}: " + "; ".join(problems)
 
 
 def _set_dotted(data: dict[str, Any], path: str, value: Any, source: str) -> None:
@@ -266,7 +237,7 @@ def validate_plan_mapping(data: Any, source: str) -> Plan:
     try:
         plan = Plan.model_validate(data)
     except ValidationError as error:
-        raise PlanError(_format_errors(source, error)) from None
+        raise PlanError(format_errors(source, error)) from None
     _check_per_module(plan, source)
     try:
         config = model_config(plan)
@@ -299,7 +270,7 @@ def _check_per_module(plan: Plan, source: str) -> None:
         try:
             plan.stages.for_module(k)
         except ValidationError as error:
-            raise PlanError(_format_errors(source, error, f"stages.per_module.{k}")) from None
+            raise PlanError(format_errors(source, error, f"stages.per_module.{k}")) from None
     stages = [(f"stages.per_module.{k}", plan.stages.for_module(k)) for k in plan.stages.per_module]
     stages += [("stages", plan.stages)] + ([("finetune", plan.finetune)] if plan.finetune else [])
     for where, stage in stages:
@@ -427,7 +398,7 @@ def load_plan(
     try:
         SweepSpec.model_validate(sweep)
     except ValidationError as error:
-        raise PlanError(_format_errors(str(path), error, "sweep")) from None
+        raise PlanError(format_errors(str(path), error, "sweep")) from None
     members = []
     for overrides, data in sweep_members(raw, str(path)):
         label = f"{path} (sweep member {overrides})" if overrides else str(path)

@@ -748,3 +748,28 @@ def test_local_jobs_that_share_cores_wait_passively(tmp_path: Path, monkeypatch:
         handle.poll()
         seen[parallel] = (tmp_path / f"log-{parallel}.txt").read_text().splitlines()[-1]
     assert seen == {1: "None", available_cores() + 1: "PASSIVE"}
+
+
+BAD_STAGE_FIELDS = [
+    ({"lr": 0}, "lr: Input should be greater than 0"),
+    ({"steps": -5}, "steps: Input should be greater than or equal to 0"),
+    ({"batch_size": 0}, "batch_size: Input should be greater than or equal to 1"),
+    ({"lr_schedule": "linear"}, "lr_schedule: Input should be 'constant' or 'cosine'"),
+    ({"stepz": 3}, "stepz: unknown key"),
+]
+
+
+@pytest.mark.parametrize(("bad", "message"), BAD_STAGE_FIELDS)
+def test_a_hand_written_stage_config_is_refused_as_a_plan_would_be(
+    tmp_path: Path, bad: dict, message: str, capsys: pytest.CaptureFixture
+) -> None:
+    from ghvae_cli.main import main
+
+    with pytest.raises(PlanError, match=f"stages.{message}"):
+        load_plan(write_plan(tmp_path, "bad", **{f"stages__{k}": v for k, v in bad.items()}))
+    config = tmp_path / "stage.yaml"
+    stage = {"output": str(tmp_path / "out"), "model": {}, "data": {}, **bad}
+    config.write_text(yaml.safe_dump(stage))
+    assert main(["train-stage", "--config", str(config)]) == 2
+    assert f"stage config: {message}" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before anything is written
