@@ -374,11 +374,6 @@ class Scheduler:
             job_file,
             {"kind": job["kind"], "spec": spec, "work_dir": str(work), "run_id": run_id, "job_id": job["id"]},
         )
-        if job["kind"] in (
-            "train",
-            "finetune",
-        ):  # the stage's config, readable by people and `ghvae memory RUN`
-            (work / "stage.yaml").write_text(yaml.safe_dump({**spec, "output": str(work)}))
         argv = job_argv(job["kind"], job_file, job["processes"])
         if run_id not in self._plans:
             self._plans[run_id] = run_plan(self.store, run_id)

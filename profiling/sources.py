@@ -2,7 +2,8 @@
 
 A plan's target is made by the command line from the orchestrator's translation (`PlanTarget`). A run
 directory holds one directory per stage job
-with `result.json` (the measured peak), `stage.yaml` (the StageConfig) and `model/manifest.json`.
+with `result.json` (the measured peak), `job.json` (the orchestrator's job: its spec is the StageConfig)
+and `model/manifest.json`.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
 from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
@@ -99,11 +99,11 @@ def find_stages(run_dir: Path) -> list[StageRecord]:
         if not manifest_path.is_file():
             raise GhvaeError(f"{stage_dir}: result.json without model/manifest.json; the stage is incomplete")
         config = ModelConfig.from_dict(json.loads(manifest_path.read_text())["config"])
-        stage_yaml = stage_dir / "stage.yaml"
+        job_json = stage_dir / "job.json"
         spec: dict[str, Any] = {}
-        if stage_yaml.is_file():
-            spec = _mapping(yaml.safe_load(stage_yaml.read_text()), str(stage_yaml))
-        data = _mapping(spec.get("data"), f"{stage_yaml}: data")
+        if job_json.is_file():
+            spec = _mapping(json.loads(job_json.read_text()).get("spec"), f"{job_json}: spec")
+        data = _mapping(spec.get("data"), f"{job_json}: spec.data")
         records.append(
             StageRecord(
                 directory=stage_dir,

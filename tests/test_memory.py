@@ -216,8 +216,8 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
         )
         result = train_stage(config)
         init = result["model"]
-        stage_yaml = {k: v for k, v in vars(config).items()}
-        (work / "stage.yaml").write_text(yaml.safe_dump(stage_yaml))
+        job = {"kind": "train", "spec": config.model_dump(), "work_dir": str(work)}
+        (work / "job.json").write_text(json.dumps(job))
     (run / "work" / "prepare").mkdir()
     (run / "work" / "prepare" / "result.json").write_text(json.dumps({"windows": 10}))  # not a stage
     assert main(["memory", str(run), "--json"]) == 0
