@@ -139,16 +139,16 @@ def load_model_config(
     data = preset_dict(preset)
     for key, value in (overrides or {}).items():
         if key == "modules" and isinstance(value, dict):
-            # per-module overrides: {index: {field: value}}
+            # per-module overrides: {k: {field: value}}, module k = 1..K as in stages.per_module
             modules = [dict(m) for m in data["modules"]]
             for key_index, fields in value.items():
-                index = int(key_index) if str(key_index).isdigit() else -1
-                if not 0 <= index < len(modules) or not isinstance(fields, dict):
+                k = int(key_index) if str(key_index).isdigit() else 0
+                if not 1 <= k <= len(modules) or not isinstance(fields, dict):
                     raise GhvaeError(
-                        f"model.overrides.modules: {key_index!r} must be a module index 0..{len(modules) - 1} "
+                        f"model.overrides.modules: {key_index!r} must be a module k = 1..{len(modules)} "
                         f"of preset {preset!r} mapping to module fields, got {fields!r}"
                     )
-                modules[index].update(fields)
+                modules[k - 1].update(fields)
             data["modules"] = modules
         else:
             data[key] = value

@@ -62,7 +62,7 @@ def test_a_corrupted_file_is_named(tmp_path: Path) -> None:
 
 def test_a_shape_mismatch_names_the_tensor(tmp_path: Path) -> None:
     _, path = saved(tmp_path, k=1)
-    other = GHVAE(load_model_config("tiny", {"modules": {0: {"channels": 12}}}, num_modules=1))
+    other = GHVAE(load_model_config("tiny", {"modules": {1: {"channels": 12}}}, num_modules=1))
     with pytest.raises(
         CheckpointError, match=r"tensor 'encoder\.net\.0\.weight' has shape \[8, 3, 4, 4\].*\[12, 3, 4, 4\]"
     ):

@@ -372,8 +372,9 @@ BAD_PLANS = [
     ({"model__overrides": {"betta": 1e-4}}, "unknown field(s) ['betta']"),
     ({"model__overrides": {"beta": "high"}}, "model.beta must be float, got 'high'"),
     ({"model__overrides": {"beta": "1e-5"}}, "YAML reads 1e-5 as text: write it with a dot"),
-    ({"model__overrides": {"modules": {7: {"channels": 8}}}}, "7 must be a module index 0..3"),
-    ({"model__overrides": {"modules": {0: {"channels": "wide"}}}}, "model.modules[0].channels must be int"),
+    ({"model__overrides": {"modules": {7: {"channels": 8}}}}, "7 must be a module k = 1..4"),
+    ({"model__overrides": {"modules": {1: {"channels": "wide"}}}}, "model.modules[0].channels must be int"),
+    ({"model__overrides": {"modules": {0: {"channels": 8}}}}, "0 must be a module k = 1..4"),
     # what the plan names on disk must exist (or be collected by the plan)
     ({**SYNTHETIC_OFF, "dataset__root": "/no/such/data"}, "dataset.root: /no/such/data holds no LeRobot"),
     (
