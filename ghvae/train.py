@@ -34,6 +34,7 @@ from ghvae.distributed import (
     shutdown,
 )
 from ghvae.errors import GhvaeError, NonFiniteLossError
+from ghvae.features import FeatureCache
 from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import StepPeak, peak_memory
 from ghvae.model import GHVAE, StepOptions
@@ -300,29 +301,10 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
     output.mkdir(parents=True, exist_ok=True)
     model, params, trained, loaded = prepare_stage_model(config)
     context = int(config.data.get("context", 2))
-    train_data = open_dataset(config.data, "train")
-    val_data = open_dataset(config.data, "val")
-    if len(train_data) == 0:
-        raise GhvaeError(f"the training split of {config.data} has no windows")
-    cache = None
-    if config.feature_cache:
-        from ghvae.features import FeatureCache
-
-        cache = FeatureCache.open(Path(config.feature_cache), expect_levels=model.num_modules - 1)
-        cache.check_valid_for(Path(config.init), train_data)
-    if config.init is None:
-        stats = train_data.action_stats()
-        if model.config.action_dim:
-            model.actions.set_stats(stats["mean"], stats["std"])
+    train_data, val_data, cache = _open_data(config, model)
     model.to(world.device)
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    start_step = 0
-    resumed_from = latest_step_checkpoint(output)
-    if resumed_from is not None:
-        load_weights(resumed_from, model, trained)
-        load_optimizer(resumed_from, optimizer)
-        start_step = read_manifest(resumed_from)["info"]["step"]
-        _truncate_metrics(output / "metrics.jsonl", start_step)
+    start_step = _resume(output, model, trained, optimizer)
     broadcast_parameters(params, world)
     options = config.step_options()
     autocast = autocast_dtype(world.device)
@@ -417,13 +399,51 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         "model": str(output / "model"),
     }
     if world.is_main:
-        final = output / "model"
-        if final.exists():  # a previous attempt died between writing the model and the result
-            shutil.rmtree(final)
-        save_checkpoint(final, model, {**info, "step": config.steps, **val}, copy_from=copy_from)
-        atomic_write_json(output / "result.json", result)
-        shutil.rmtree(output / "checkpoints", ignore_errors=True)  # the resume points are spent
+        _publish(output, model, {**info, "step": config.steps, **val}, copy_from, result)
     return result
+
+
+def _open_data(config: StageConfig, model: nn.Module) -> tuple[Any, Any, Any]:
+    """The train and val windows, and the feature cache a greedy stage k > 1 reads instead of encoding.
+    A stage trained from scratch takes its action normalisation from its training data."""
+    train_data = open_dataset(config.data, "train")
+    val_data = open_dataset(config.data, "val")
+    if len(train_data) == 0:
+        raise GhvaeError(f"the training split of {config.data} has no windows")
+    cache = None
+    if config.feature_cache:
+        cache = FeatureCache.open(Path(config.feature_cache), expect_levels=model.num_modules - 1)
+        cache.check_valid_for(Path(config.init), train_data)
+    if config.init is None:
+        stats = train_data.action_stats()
+        if model.config.action_dim:
+            model.actions.set_stats(stats["mean"], stats["std"])
+    return train_data, val_data, cache
+
+
+def _resume(output: Path, model: nn.Module, trained: list[str], optimizer: torch.optim.Optimizer) -> int:
+    """The step to start from: 0, or the latest in-stage checkpoint's (weights, AdamW state and the
+    metrics log rolled back to it)."""
+    resumed_from = latest_step_checkpoint(output)
+    if resumed_from is None:
+        return 0
+    load_weights(resumed_from, model, trained)
+    load_optimizer(resumed_from, optimizer)
+    start_step = read_manifest(resumed_from)["info"]["step"]
+    _truncate_metrics(output / "metrics.jsonl", start_step)
+    return start_step
+
+
+def _publish(
+    output: Path, model: nn.Module, info: dict[str, Any], copy_from: dict[str, Path], result: dict[str, Any]
+) -> None:
+    """The final model, then result.json (what marks the stage done), then the spent resume points."""
+    final = output / "model"
+    if final.exists():  # a previous attempt died between writing the model and the result
+        shutil.rmtree(final)
+    save_checkpoint(final, model, info, copy_from=copy_from)
+    atomic_write_json(output / "result.json", result)
+    shutil.rmtree(output / "checkpoints", ignore_errors=True)  # the resume points are spent
 
 
 def _log(path: Path, record: dict[str, Any]) -> None:
