@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ghvae.config import ModelConfig
-from orchestrator.plan import CollectSpec, Plan, model_config
+from orchestrator.plan import CollectSpec, EvalSpec, Plan, model_config
 
 
 @dataclass
@@ -81,15 +81,32 @@ def train_spec(
 
 
 def expand(plan: Plan) -> list[Job]:
-    jobs: list[Job] = []
+    """The plan's jobs in dependency order: data, the stages (with their feature caches), fine-tuning,
+    then the evaluations of the final model; each job's key covers its spec and its dependencies' keys."""
     data = data_spec(plan)
-    model = model_config(plan)
+    jobs: list[Job] = []
     start: list[str] = []
     if plan.dataset.collect is not None:
         jobs.append(Job("collect", "collect", collect_spec(plan.dataset.collect, str(plan.dataset.root))))
         start = ["collect"]
     jobs.append(Job("prepare", "prepare", {"data": data}, deps=start))
-    previous: str | None = None
+    final = _training_jobs(plan, data, jobs)
+    for i, evaluation in enumerate(plan.evaluations, start=1):
+        if evaluation.kind == "video":
+            _video_jobs(i, evaluation, data, final, jobs)
+        else:
+            _plan_jobs(i, evaluation, data, final, jobs)
+    keys: dict[str, str] = {}
+    for job in jobs:  # dependencies always come first
+        job.compute_key([keys[d] for d in job.deps])
+        keys[job.id] = job.key
+    return jobs
+
+
+def _training_jobs(plan: Plan, data: dict[str, Any], jobs: list[Job]) -> str:
+    """Greedy stages 1..K (stage k > 1 on the cache of encoders 1..k-1) or one end-to-end stage, then
+    fine-tuning; appended to `jobs`. Returns the job whose model is final."""
+    model = model_config(plan)
     processes = plan.resources.processes_per_stage
     if plan.stages.mode == "end-to-end":
         spec = train_spec(plan, data, "e2e", model, plan.stages.for_module(plan.model.modules).model_dump())
@@ -98,6 +115,7 @@ def expand(plan: Plan) -> list[Job]:
         )
         previous = "train-e2e"
     else:
+        previous = None
         for k in range(1, plan.model.modules + 1):
             stage = plan.stages.for_module(k)
             cache = None
@@ -123,58 +141,55 @@ def expand(plan: Plan) -> list[Job]:
             deps = ["prepare"] + ([previous] if previous else []) + ([cache] if cache else [])
             jobs.append(Job(f"train-{k}", "train", spec, deps=deps, module=k, processes=processes))
             previous = f"train-{k}"
-    final = previous
-    if plan.finetune is not None:
-        spec = train_spec(plan, data, "e2e", model, plan.finetune.model_dump(), init=final)
+    if plan.finetune is None:
+        return previous
+    spec = train_spec(plan, data, "e2e", model, plan.finetune.model_dump(), init=previous)
+    jobs.append(
+        Job("finetune", "finetune", spec, deps=[previous], module=plan.model.modules, processes=processes)
+    )
+    return "finetune"
+
+
+def _video_jobs(i: int, evaluation: EvalSpec, data: dict[str, Any], final: str, jobs: list[Job]) -> None:
+    """Video metrics of the final model, or of every stage's (`per_stage`)."""
+    scored = [j.id for j in jobs if j.kind in ("train", "finetune")] if evaluation.per_stage else [final]
+    for model_job in scored:
+        spec = {
+            "checkpoint": {"$output": model_job, "path": "model"},
+            "data": data,
+            "samples": evaluation.samples,
+            "windows": evaluation.windows,
+            "seed": evaluation.seed,
+        }
+        suffix = f"-{model_job}" if evaluation.per_stage else ""
+        jobs.append(Job(f"eval-video-{i}{suffix}", "eval-video", spec, deps=[model_job]))
+
+
+def _plan_jobs(i: int, evaluation: EvalSpec, data: dict[str, Any], final: str, jobs: list[Job]) -> None:
+    """Planning with the final model and each reference (after the goal tasks, collected if asked)."""
+    deps = [final]
+    if evaluation.collect_tasks is not None:
         jobs.append(
-            Job("finetune", "finetune", spec, deps=[final], module=plan.model.modules, processes=processes)
+            Job(f"tasks-{i}", "collect", collect_spec(evaluation.collect_tasks, str(evaluation.tasks)))
         )
-        final = "finetune"
-    for i, evaluation in enumerate(plan.evaluations, start=1):
-        if evaluation.kind == "video":
-            scored = (
-                [j.id for j in jobs if j.kind in ("train", "finetune")] if evaluation.per_stage else [final]
-            )
-            for model_job in scored:
-                spec = {
-                    "checkpoint": {"$output": model_job, "path": "model"},
-                    "data": data,
-                    "samples": evaluation.samples,
-                    "windows": evaluation.windows,
-                    "seed": evaluation.seed,
-                }
-                suffix = f"-{model_job}" if evaluation.per_stage else ""
-                jobs.append(Job(f"eval-video-{i}{suffix}", "eval-video", spec, deps=[model_job]))
-            continue
-        deps = [final]
-        if evaluation.collect_tasks is not None:
-            jobs.append(
-                Job(f"tasks-{i}", "collect", collect_spec(evaluation.collect_tasks, str(evaluation.tasks)))
-            )
-            deps.append(f"tasks-{i}")
-        for model_name in ["checkpoint", *evaluation.references]:
-            spec = {
-                "model": {"$output": final, "path": "model"} if model_name == "checkpoint" else model_name,
-                "env": evaluation.env,
-                "tasks": evaluation.tasks,
-                "trials": evaluation.trials,
-                "planner": evaluation.planner,
-                "sequences": evaluation.sequences,
-                "seed": evaluation.seed,
-                "action_stats": data.get("source"),
-                **({"hold": True} if evaluation.hold else {}),  # absent when off: older runs' keys hold
-                # absent when not set: `eval plan` takes the task set's calibration
-                **({"max_steps": evaluation.max_steps} if evaluation.max_steps is not None else {}),
-            }
-            job_deps = (
-                deps if model_name == "checkpoint" else ["prepare", *deps[1:]]
-            )  # action stats from the data
-            jobs.append(Job(f"eval-plan-{i}-{model_name}", "eval-plan", spec, deps=job_deps))
-    keys: dict[str, str] = {}
-    for job in jobs:  # dependencies always come first
-        job.compute_key([keys[d] for d in job.deps])
-        keys[job.id] = job.key
-    return jobs
+        deps.append(f"tasks-{i}")
+    for model_name in ["checkpoint", *evaluation.references]:
+        spec = {
+            "model": {"$output": final, "path": "model"} if model_name == "checkpoint" else model_name,
+            "env": evaluation.env,
+            "tasks": evaluation.tasks,
+            "trials": evaluation.trials,
+            "planner": evaluation.planner,
+            "sequences": evaluation.sequences,
+            "seed": evaluation.seed,
+            "action_stats": data.get("source"),
+            **({"hold": True} if evaluation.hold else {}),  # absent when off: older runs' keys hold
+            # absent when not set: `eval plan` takes the task set's calibration
+            **({"max_steps": evaluation.max_steps} if evaluation.max_steps is not None else {}),
+        }
+        # a reference needs no model, only the training data's action statistics
+        job_deps = deps if model_name == "checkpoint" else ["prepare", *deps[1:]]
+        jobs.append(Job(f"eval-plan-{i}-{model_name}", "eval-plan", spec, deps=job_deps))
 
 
 def final_job(jobs: list[Job]) -> str:
