@@ -26,8 +26,11 @@ import numpy as np
 import torch
 
 from ghvae import metrics
+from ghvae.data.frames import prepare_frame
+from ghvae.data.lerobot_io import read_column
 from ghvae.errors import GhvaeError
 from ghvae.progress import StepProgress
+from ghvae.visualize import write_gif, write_grid
 
 
 def window_indices(length: int, count: int | None) -> list[int]:
@@ -60,8 +63,7 @@ class Replayer:
             return None, "no simulator truth: the dataset records no physics states of a known environment"
         if getattr(dataset, "stride", 1) != 1:
             return None, "no simulator truth: windows with a frame stride do not replay recorded actions"
-        from ghvae.data.lerobot_io import read_column
-        from ghvae.envs import make_env
+        from ghvae.envs import make_env  # mujoco
 
         kwargs = dict(meta.get("env_kwargs") or {})
         env = make_env(meta["env"], **kwargs)
@@ -69,8 +71,6 @@ class Replayer:
 
     def render(self, frame_index: int, actions: np.ndarray) -> torch.Tensor:
         """Frames [T, 3, H, W] in [0, 1] after each of `actions` [T, A], from the state at `frame_index`."""
-        from ghvae.data.frames import prepare_frame
-
         self.env.set_physics_state(np.asarray(self.states[frame_index], dtype=np.float64))
         frames = []
         for action in actions:
@@ -140,6 +140,19 @@ class VideoScores:
 
 
 # -- the evaluation ---------------------------------------------------------------------------------
+@dataclass
+class _Extras:
+    """The optional parts of an evaluation: LPIPS, FVD (its clips), the simulator, the windows to show."""
+
+    lpips: metrics.LPIPSMetric | None
+    fvd: metrics.FVDMetric | None
+    replayer: Replayer | None
+    grid_windows: int
+    real_clips: list[torch.Tensor] = field(default_factory=list)
+    fake_clips: list[torch.Tensor] = field(default_factory=list)
+    grid_items: list[tuple[torch.Tensor, torch.Tensor]] = field(default_factory=list)
+
+
 def _batch(dataset: Any, indices: list[int], resolution: int, context: int) -> dict[str, torch.Tensor]:
     items = [dataset[i] for i in indices]
     frames = torch.stack([item["frames"] for item in items]).float() / 255.0
@@ -179,6 +192,83 @@ def _rollout(
     )
 
 
+def _score_window(
+    scores: VideoScores,
+    extras: _Extras,
+    frames: torch.Tensor,
+    predicted: torch.Tensor,
+    counterfactual: torch.Tensor,
+    own_actions: torch.Tensor,
+    other_actions: torch.Tensor,
+    first: int,
+    context: int,
+) -> None:
+    """One window: frames [L, ...], the rollouts [S, T, ...] under its own and the other window's actions."""
+    truth = frames[context:]
+    scores.score_window(predicted, truth, frames[context - 1])
+    scores.sensitivity.append(float((predicted - counterfactual).abs().mean()))
+    if extras.replayer is not None:
+        own = extras.replayer.render(first, own_actions[context - 1 :].numpy())
+        other = extras.replayer.render(first, other_actions[context - 1 :].numpy())
+        scores.sensitivity_truth.append(float((own - other).abs().mean()))
+        scores.counterfactual_psnr.append(best_of(counterfactual, other, "psnr")[0])
+        copied = frames[context - 1].expand_as(other)[None]
+        scores.counterfactual_copy_psnr.append(best_of(copied, other, "psnr")[0])
+    if extras.lpips is not None:
+        s, t = predicted.shape[:2]
+        d = extras.lpips(predicted.flatten(0, 1), truth.repeat(s, 1, 1, 1)).view(s, t)
+        scores.lpips.append(metrics.best_of_samples(d.numpy(), higher_is_better=False)[0])
+    if extras.fvd is not None:
+        extras.real_clips.append(frames)
+        extras.fake_clips.append(torch.cat([frames[:context], predicted[0]]))
+    if len(extras.grid_items) < extras.grid_windows:
+        extras.grid_items.append((truth, predicted))
+
+
+def _score_windows(
+    model: torch.nn.Module,
+    dataset: Any,
+    indices: list[int],
+    scores: VideoScores,
+    extras: _Extras,
+    *,
+    context: int,
+    samples: int,
+    batch_size: int,
+    seed: int,
+    progress: bool,
+) -> None:
+    """Roll out and score the windows `indices` in batches, each also under its other window's actions."""
+    resolution = int(model.config.resolution)
+    others = [indices[other_window(p, len(indices))] for p in range(len(indices))]
+    bar = StepProgress(len(indices), description="video metrics", enabled=progress)
+    try:
+        for start in range(0, len(indices), batch_size):
+            batch = _batch(dataset, indices[start : start + batch_size], resolution, context)
+            other_actions = _batch(dataset, others[start : start + batch_size], resolution, context)[
+                "actions"
+            ]
+            noise_seed = seed * 1_000_003 + start
+            predicted = _rollout(model, batch, batch["actions"], context, samples, noise_seed)
+            counterfactual = _rollout(model, batch, other_actions, context, samples, noise_seed)
+            for b in range(predicted.shape[0]):
+                first = int(batch["frame_index"][b, context - 1])
+                _score_window(
+                    scores,
+                    extras,
+                    batch["frames"][b],
+                    predicted[b],
+                    counterfactual[b],
+                    batch["actions"][b],
+                    other_actions[b],
+                    first,
+                    context,
+                )
+            bar.update(min(start + batch_size, len(indices)))
+    finally:
+        bar.close()
+
+
 def evaluate_video(
     model: torch.nn.Module,
     dataset: Any,
@@ -204,55 +294,33 @@ def evaluate_video(
     if samples < 1:
         raise GhvaeError(f"--samples must be at least 1, got {samples}")
     indices = window_indices(len(dataset), windows)
-    resolution = int(model.config.resolution)
     lpips_status, fvd_status = metrics.lpips_status(), metrics.fvd_status()
     lpips_metric = metrics.LPIPSMetric() if lpips and lpips_status.available else None
     fvd_metric = metrics.FVDMetric() if fvd and fvd_status.available and len(indices) >= 2 else None
     replayer, replay_message = (
         Replayer.open(dataset) if simulator else (None, "simulator truth not asked for")
     )
-    others = [indices[other_window(p, len(indices))] for p in range(len(indices))]
-
+    extras = _Extras(lpips_metric, fvd_metric, replayer, grid_windows)
     scores = VideoScores()
-    real_clips, fake_clips, grid_items = [], [], []
     started = time.time()
-    bar = StepProgress(len(indices), description="video metrics", enabled=progress)
     try:
-        for start in range(0, len(indices), batch_size):
-            batch = _batch(dataset, indices[start : start + batch_size], resolution, context)
-            other_actions = _batch(dataset, others[start : start + batch_size], resolution, context)[
-                "actions"
-            ]
-            noise_seed = seed * 1_000_003 + start
-            predicted = _rollout(model, batch, batch["actions"], context, samples, noise_seed)
-            counterfactual = _rollout(model, batch, other_actions, context, samples, noise_seed)
-            truth = batch["frames"][:, context:]
-            for b in range(truth.shape[0]):
-                scores.score_window(predicted[b], truth[b], batch["frames"][b, context - 1])
-                scores.sensitivity.append(float((predicted[b] - counterfactual[b]).abs().mean()))
-                if replayer is not None:
-                    first = int(batch["frame_index"][b, context - 1])
-                    own = replayer.render(first, batch["actions"][b, context - 1 :].numpy())
-                    other = replayer.render(first, other_actions[b, context - 1 :].numpy())
-                    scores.sensitivity_truth.append(float((own - other).abs().mean()))
-                    scores.counterfactual_psnr.append(best_of(counterfactual[b], other, "psnr")[0])
-                    copied = batch["frames"][b, context - 1].expand_as(other)[None]
-                    scores.counterfactual_copy_psnr.append(best_of(copied, other, "psnr")[0])
-                if lpips_metric is not None:
-                    s, t = predicted[b].shape[:2]
-                    d = lpips_metric(predicted[b].flatten(0, 1), truth[b].repeat(s, 1, 1, 1)).view(s, t)
-                    scores.lpips.append(metrics.best_of_samples(d.numpy(), higher_is_better=False)[0])
-                if fvd_metric is not None:
-                    real_clips.append(batch["frames"][b])
-                    fake_clips.append(torch.cat([batch["frames"][b, :context], predicted[b, 0]]))
-                if len(grid_items) < grid_windows:
-                    grid_items.append((truth[b], predicted[b]))
-            bar.update(min(start + batch_size, len(indices)))
+        _score_windows(
+            model,
+            dataset,
+            indices,
+            scores,
+            extras,
+            context=context,
+            samples=samples,
+            batch_size=batch_size,
+            seed=seed,
+            progress=progress,
+        )
     finally:
-        bar.close()
         if replayer is not None:
             replayer.close()
 
+    grid_items = extras.grid_items
     result: dict[str, Any] = {
         "windows": len(scores.psnr.means),
         "samples": samples,
@@ -268,7 +336,7 @@ def evaluate_video(
             lpips_status.message if not lpips_status.available else "LPIPS not asked for"
         )
     if fvd_metric is not None:
-        result["fvd"] = fvd_metric(torch.stack(real_clips), torch.stack(fake_clips))
+        result["fvd"] = fvd_metric(torch.stack(extras.real_clips), torch.stack(extras.fake_clips))
     elif not fvd_status.available:
         result["messages"].append(fvd_status.message)
     elif fvd:
@@ -279,51 +347,3 @@ def evaluate_video(
         result["gif"] = str(write_gif(Path(gif_path), grid_items))
     result["seconds"] = time.time() - started
     return result
-
-
-# -- pictures ---------------------------------------------------------------------------------------
-def _stacked_grid(items: list[tuple[torch.Tensor, torch.Tensor]]) -> np.ndarray:
-    from ghvae.visualize import prediction_grid
-
-    grids = [prediction_grid(truth, samples) for truth, samples in items]
-    width = max(g.shape[1] for g in grids)
-    padded = [np.pad(g, ((0, 8), (0, width - g.shape[1]), (0, 0)), constant_values=255) for g in grids]
-    return np.concatenate(padded)[:-8]
-
-
-def write_grid(path: Path, items: list[tuple[torch.Tensor, torch.Tensor]]) -> Path:
-    """PNG: per window, a row of ground truth then a row per sample; columns are time steps."""
-    from ghvae.visualize import write_png
-
-    write_png(path, _stacked_grid(items))
-    return path
-
-
-def write_gif(path: Path, items: list[tuple[torch.Tensor, torch.Tensor]], fps: float = 4.0) -> Path:
-    """GIF: per window a row [truth | sample 1 | ... ], one GIF frame per predicted step."""
-    import cv2
-    import imageio.v3 as iio
-
-    from ghvae.fileio import atomic_write
-    from ghvae.visualize import to_uint8_image
-
-    steps = min(truth.shape[0] for truth, _ in items)
-    frames = []
-    for t in range(steps):
-        rows = []
-        for truth, samples in items:
-            tiles = [to_uint8_image(truth[t])] + [to_uint8_image(s[t]) for s in samples]
-            rows.append(
-                np.concatenate([np.pad(x, ((1, 1), (1, 1), (0, 0)), constant_values=255) for x in tiles], 1)
-            )
-        width = max(r.shape[1] for r in rows)
-        image = np.concatenate(
-            [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
-        )
-        frames.append(cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST))
-
-    def write(tmp: Path) -> None:
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
-
-    atomic_write(path, write)
-    return path

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import imageio.v3 as iio
 import numpy as np
 import torch
 
@@ -29,6 +30,43 @@ def prediction_grid(truth: torch.Tensor, samples: torch.Tensor, scale: int = 2, 
             y, x = r * (height + gap), t * (width + gap)
             grid[y : y + height, x : x + width] = to_uint8_image(row[t])
     return cv2.resize(grid, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+
+
+def _stacked_grid(items: list[tuple[torch.Tensor, torch.Tensor]]) -> np.ndarray:
+    grids = [prediction_grid(truth, samples) for truth, samples in items]
+    width = max(g.shape[1] for g in grids)
+    padded = [np.pad(g, ((0, 8), (0, width - g.shape[1]), (0, 0)), constant_values=255) for g in grids]
+    return np.concatenate(padded)[:-8]
+
+
+def write_grid(path: Path, items: list[tuple[torch.Tensor, torch.Tensor]]) -> Path:
+    """PNG: per window, a row of ground truth then a row per sample; columns are time steps."""
+    write_png(path, _stacked_grid(items))
+    return path
+
+
+def write_gif(path: Path, items: list[tuple[torch.Tensor, torch.Tensor]], fps: float = 4.0) -> Path:
+    """GIF: per window a row [truth | sample 1 | ... ], one GIF frame per predicted step."""
+    steps = min(truth.shape[0] for truth, _ in items)
+    frames = []
+    for t in range(steps):
+        rows = []
+        for truth, samples in items:
+            tiles = [to_uint8_image(truth[t])] + [to_uint8_image(s[t]) for s in samples]
+            rows.append(
+                np.concatenate([np.pad(x, ((1, 1), (1, 1), (0, 0)), constant_values=255) for x in tiles], 1)
+            )
+        width = max(r.shape[1] for r in rows)
+        image = np.concatenate(
+            [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+        )
+        frames.append(cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST))
+
+    def write(tmp: Path) -> None:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+
+    atomic_write(path, write)
+    return path
 
 
 def write_png(path: Path, image_rgb: np.ndarray) -> None:
