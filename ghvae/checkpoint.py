@@ -20,7 +20,7 @@ from torch import nn
 
 from ghvae.build import build_model, model_parts
 from ghvae.config import ModelConfig
-from ghvae.errors import CheckpointError
+from ghvae.errors import CheckpointError, GhvaeError
 from ghvae.fileio import atomic_directory, sha256_file
 
 FORMAT = "ghvae-checkpoint/1"
@@ -171,6 +171,22 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[nn.Modul
         model.drop_unused()
     load_weights(path, model)
     return model.to(device).eval(), manifest
+
+
+def load_predictor(path: Path) -> tuple[nn.Module, dict[str, Any]]:
+    """`load_model` for evaluation: refuses a checkpoint whose model cannot predict frames."""
+    model, manifest = load_model(path)
+    if not hasattr(model, "predict"):
+        raise GhvaeError(f"{path} holds a {type(model).__name__}, which has no predict call")
+    return model, manifest
+
+
+def checkpoint_context(manifest: dict[str, Any], override: int | None) -> int:
+    """The number of context frames: as asked, else as recorded by training, else 2 (the default)."""
+    if override is not None:
+        return int(override)
+    info = manifest.get("info", {}) or {}
+    return int(info.get("context", 2))
 
 
 def load_optimizer(path: Path, optimizer: torch.optim.Optimizer) -> None:

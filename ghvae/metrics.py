@@ -5,6 +5,7 @@ from its hub cache; FVD uses the TorchScript I3D that the common PyTorch FVD imp
 (`i3d_torchscript.pt`, from StyleGAN-V / fvd-comparison). Each is used only when the weights are already on
 disk: `lpips_status()` / `fvd_status()` then say so, otherwise they give a message that says what file
 to put where. Frames are float in [0, 1], laid out [..., 3, H, W] as `predict` returns them.
+Beside them, the standard errors the evaluations report (of a mean, of a success rate).
 """
 
 from __future__ import annotations
@@ -95,6 +96,14 @@ def mean_and_stderr(values: Sequence[float]) -> tuple[float, float]:
     if array.size == 1:
         return float(array[0]), 0.0
     return float(array.mean()), float(array.std(ddof=1) / math.sqrt(array.size))
+
+
+def stderr_of_rate(successes: int, n: int) -> float:
+    """Binomial standard error sqrt(p (1 - p) / n)."""
+    if n == 0:
+        return float("nan")
+    p = successes / n
+    return math.sqrt(p * (1 - p) / n)
 
 
 # -- LPIPS --------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ghvae.errors import GhvaeError
+from orchestrator.run_record import resolve_checkpoint
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -181,7 +182,7 @@ def plan_command(args: argparse.Namespace) -> int:
 
     # Mesa's software rasteriser would start a thread per core for each 64x64 frame; one is faster here.
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    from ghvae.evaluation import PlanSpec, evaluate_planning, resolve_checkpoint
+    from ghvae.planning.evaluation import PlanSpec, evaluate_planning
 
     if (args.checkpoint is None) == (args.model is None):
         raise GhvaeError("give either a checkpoint/run directory or --model oracle|random (exactly one)")
@@ -215,7 +216,7 @@ def plan_command(args: argparse.Namespace) -> int:
 
 
 def _plan_summary(r: dict[str, Any]) -> str:
-    from ghvae.evaluation import model_label
+    from ghvae.planning.evaluation import model_label
 
     env = "" if r["env_success_rate"] is None else f", env success {r['env_success_rate']:.0%}"
     return (
@@ -255,10 +256,11 @@ def open_video_dataset(
 
 
 def video_command(args: argparse.Namespace) -> int:
-    from ghvae.evaluation import checkpoint_context, load_checkpoint
+    from ghvae.checkpoint import checkpoint_context, load_predictor
     from ghvae.video_eval import evaluate_video
 
-    model, manifest, path = load_checkpoint(args.checkpoint)
+    path = resolve_checkpoint(args.checkpoint)
+    model, manifest = load_predictor(path)
     context = checkpoint_context(manifest, args.context)
     resolution = int(model.config.resolution)
     dataset = open_video_dataset(

@@ -26,19 +26,18 @@ from ghvae.data.calibration import (
 from ghvae.data.meta import read_meta, write_meta
 from ghvae.data.tasks import load_tasks
 from ghvae.errors import DataError, GhvaeError
-from ghvae.evaluation import (
-    PlanSpec,
-    _Worker,
-    aggregate_trials,
-    evaluate_planning,
-    resolve_checkpoint,
-    stderr_of_rate,
-    trial_schedule,
-)
+from ghvae.metrics import stderr_of_rate
 from ghvae.planning.actions import (
     binary_from_moments,
     distribution_from_stats,
     uniform_distribution,
+)
+from ghvae.planning.evaluation import (
+    PlanSpec,
+    _Worker,
+    aggregate_trials,
+    evaluate_planning,
+    trial_schedule,
 )
 from ghvae.planning.models import (
     CheckpointPredictor,
@@ -50,6 +49,7 @@ from ghvae.planning.models import (
 )
 from ghvae.planning.planners import CEM, PlannerConfig, RandomShooting, l1_cost, make_planner
 from ghvae.planning.trial import run_trial
+from orchestrator.run_record import resolve_checkpoint
 
 BOUNDS = (np.full(4, -1.0), np.full(4, 1.0))
 
@@ -577,7 +577,7 @@ def test_a_trial_worker_ends_when_its_parent_is_killed(tmp_path: Path) -> None:
         "import os, time\n"
         "from concurrent.futures import ProcessPoolExecutor\n"
         "from multiprocessing import get_context\n"
-        "from ghvae.evaluation import die_with_parent\n"
+        "from ghvae.planning.evaluation import die_with_parent\n"
         "def work(path):\n"
         "    open(path, 'w').write(str(os.getpid())); time.sleep(120)\n"
         "if __name__ == '__main__':\n"

@@ -4,6 +4,8 @@
 - `actions`: the sampling distribution (training-data statistics, binary gripper).
 - `models`: controllers — a checkpoint's `predict`, the simulator oracle, random actions.
 - `trial`: one trial from a goal task, judged by object positions; MP4 recording.
+- `record`: a trial written as MP4 and MCAP.
+- `evaluation`: trials over goal tasks in worker processes, aggregated (`ghvae eval plan`).
 """
 
 from ghvae.planning.actions import ActionDistribution

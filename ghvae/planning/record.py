@@ -1,5 +1,5 @@
-"""A planning trial as MCAP (through the data package's writer), for Foxglove: what happened, side by side
-with what the model predicted would happen and the goal."""
+"""A planning trial recorded: an MP4 to watch and an MCAP for Foxglove, both showing what happened side by
+side with what the model predicted would happen and the goal."""
 
 from __future__ import annotations
 
@@ -8,16 +8,28 @@ from typing import Any
 
 import numpy as np
 
+from ghvae.data.mcap_io import write_episode_mcap
+from ghvae.planning.trial import write_trial_mp4
+
 PREDICTION_TOPIC = "/prediction/image"
 GOAL_TOPIC = "/goal/image"
+
+
+def write_trial_record(
+    directory: Path, index: int, task: Any, result: Any, frames: Any, env: Any
+) -> dict[str, str]:
+    """trial-NNN-epE.mp4 ([executed | goal | predicted]) and .mcap (through ghvae.data.mcap_io)."""
+    stem = directory / f"trial-{index:03d}-ep{int(task.episode_index)}"
+    write_trial_mp4(stem.with_suffix(".mp4"), frames, fps=float(getattr(env, "fps", 10.0)))
+    paths = {"mp4": str(stem.with_suffix(".mp4"))}
+    paths["mcap"] = str(write_trial_mcap(stem.with_suffix(".mcap"), task, result, frames, env))
+    return paths
 
 
 def write_trial_mcap(path: Path, task: Any, result: Any, frames: Any, env: Any) -> Path:
     """Executed frames on /<camera>/image, actions on /action, end-effector states on /state, the chosen
     plan's prediction of each executed frame on /prediction/image (the start frame first, so times line
     up) and the goal image once on /goal/image."""
-    from ghvae.data.mcap_io import write_episode_mcap
-
     del task, result  # the trial's numbers live in the result JSON; the file holds the streams
     extra: dict[str, list[np.ndarray]] = {GOAL_TOPIC: [frames.goal]}
     if any(p is not None for p in frames.predicted):

@@ -1,21 +1,21 @@
-"""Evaluation jobs: which checkpoint to evaluate, and planning trials over goal tasks.
+"""Planning evaluation: trials over goal tasks with a checkpoint or a reference, aggregated with errors.
 
-Video metrics live in `ghvae.video_eval`. Both take a checkpoint or a run (`resolve_checkpoint`), both
-predict through the model's one `predict` call, and both return a JSON-ready mapping of means with
-standard errors. Planning trials run in
-worker processes (spawned, each with its own environment and model) when there are cores to spare;
-each trial seeds its own generators from (seed, episode), so results do not depend on the split.
+Trials run in worker processes (spawned, each with its own environment and model) when there are cores
+to spare; each trial seeds its own generators from (seed, episode), so results do not depend on the
+split. The result is a JSON-ready mapping: success rate ± binomial standard error, distances, timings.
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
-import math
+import multiprocessing
 import os
 import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,59 +23,18 @@ from typing import Any
 import numpy as np
 import torch
 
+from ghvae.checkpoint import checkpoint_context, load_predictor
 from ghvae.cores import available_cores
-from ghvae.errors import CheckpointError, GhvaeError
+from ghvae.errors import GhvaeError
+from ghvae.metrics import mean_and_stderr, stderr_of_rate
+from ghvae.planning.actions import distribution_from_model, distribution_from_stats, uniform_distribution
+from ghvae.planning.models import CheckpointPredictor, ForesightController, RandomController, SimulatorOracle
 from ghvae.planning.planners import PlannerConfig
+from ghvae.planning.record import write_trial_record
+from ghvae.planning.trial import run_trial
+from ghvae.progress import StepProgress
 
 REFERENCES = ("oracle", "random")
-
-
-# -- which model ----------------------------------------------------------------------------------
-def resolve_checkpoint(path: str | Path) -> Path:
-    """CKPT (a directory with manifest.json) or RUN (a directory whose run.json names "final_model")."""
-    path = Path(path)
-    if (path / "manifest.json").is_file():
-        return path
-    run_file = path / "run.json"
-    if run_file.is_file():
-        try:
-            run = json.loads(run_file.read_text())
-        except json.JSONDecodeError as error:
-            raise GhvaeError(f"{run_file} is not valid JSON ({error}); the run record is corrupt") from None
-        final = run.get("final_model") if isinstance(run, dict) else None
-        if not final:
-            raise GhvaeError(
-                f'{run_file} has no "final_model": the run has not finished training; wait for it or '
-                "pass a stage's checkpoint directory (…/model) instead"
-            )
-        model = Path(final) if Path(final).is_absolute() else path / final
-        if not (model / "manifest.json").is_file():
-            raise CheckpointError(f"{run_file} names final_model {final!r}, but {model} is not a checkpoint")
-        return model
-    if not path.exists():
-        raise GhvaeError(f"{path} does not exist: give a checkpoint directory or a run directory")
-    raise GhvaeError(
-        f"{path} is neither a checkpoint (no manifest.json) nor a run (no run.json); give a stage's "
-        "model/ directory or a run directory"
-    )
-
-
-def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any], Path]:
-    from ghvae.checkpoint import load_model
-
-    resolved = resolve_checkpoint(path)
-    model, manifest = load_model(resolved)
-    if not hasattr(model, "predict"):
-        raise GhvaeError(f"{resolved} holds a {type(model).__name__}, which has no predict call")
-    return model, manifest, resolved
-
-
-def checkpoint_context(manifest: dict[str, Any], override: int | None) -> int:
-    """The number of context frames: as asked, else as recorded by training, else 2 (the default)."""
-    if override is not None:
-        return int(override)
-    info = manifest.get("info", {}) or {}
-    return int(info.get("context", 2))
 
 
 def model_label(model: str) -> str:
@@ -86,20 +45,11 @@ def model_label(model: str) -> str:
     return f"{path.parent.name}/{path.name}" if path.name == "model" and path.parent.name else path.name
 
 
-def stderr_of_rate(successes: int, n: int) -> float:
-    """Binomial standard error sqrt(p (1 - p) / n)."""
-    if n == 0:
-        return float("nan")
-    p = successes / n
-    return math.sqrt(p * (1 - p) / n)
-
-
-# -- planning -------------------------------------------------------------------------------------
 @dataclass
 class PlanSpec:
     """Everything a worker needs to build its controller and run trials (plain data: it is pickled)."""
 
-    model: str  # a checkpoint path, or "oracle" / "random"
+    model: str  # a checkpoint directory, or "oracle" / "random"
     env: str
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     seed: int = 0
@@ -118,6 +68,7 @@ class PlanSpec:
         return out
 
 
+# -- one worker's trials ----------------------------------------------------------------------------
 class _Worker:
     """A worker's controllers and environments, made once per environment configuration."""
 
@@ -126,7 +77,7 @@ class _Worker:
         self.model = None
         self.manifest: dict[str, Any] = {}
         if spec.model not in REFERENCES:
-            self.model, self.manifest, _ = load_checkpoint(spec.model)
+            self.model, self.manifest = load_predictor(Path(spec.model))
         self._built: dict[str, tuple[Any, Any]] = {}
 
     def planning_resolution(self, task: Any) -> int:
@@ -136,19 +87,24 @@ class _Worker:
             return int(self.spec.resolution)
         return int(np.asarray(task.goal_image).shape[0])
 
+    def distribution(self, env: Any) -> Any:
+        """The actions to sample: the model's training statistics, the data's given, else uniform."""
+        if self.model is not None:
+            return distribution_from_model(self.model, env)
+        stats = self.spec.action_stats
+        if stats is not None:
+            return distribution_from_stats(
+                stats["mean"],
+                stats["std"],
+                env.action_low,
+                env.action_high,
+                action_names=env.action_names,
+                source="dataset",
+            )
+        return uniform_distribution(env.action_low, env.action_high, action_names=env.action_names)
+
     def build(self, task: Any) -> tuple[Any, Any]:
-        from ghvae.envs import make_env
-        from ghvae.planning.actions import (
-            distribution_from_model,
-            distribution_from_stats,
-            uniform_distribution,
-        )
-        from ghvae.planning.models import (
-            CheckpointPredictor,
-            ForesightController,
-            RandomController,
-            SimulatorOracle,
-        )
+        from ghvae.envs import make_env  # mujoco
 
         spec = self.spec
         resolution = self.planning_resolution(task)
@@ -157,21 +113,7 @@ class _Worker:
         if key in self._built:
             return self._built[key]
         env = make_env(task.env, resolution=resolution, seed=spec.seed, **kwargs)
-        if self.model is not None:
-            distribution = distribution_from_model(self.model, env)
-        elif spec.action_stats is not None:
-            distribution = distribution_from_stats(
-                spec.action_stats["mean"],
-                spec.action_stats["std"],
-                env.action_low,
-                env.action_high,
-                action_names=env.action_names,
-                source="dataset",
-            )
-        else:
-            distribution = uniform_distribution(
-                env.action_low, env.action_high, action_names=env.action_names
-            )
+        distribution = self.distribution(env)
         if spec.model == "random":
             controller: Any = RandomController(spec.planner.horizon, distribution, resolution)
         elif spec.model == "oracle":
@@ -185,8 +127,6 @@ class _Worker:
         return controller, env
 
     def run(self, index: int, task: Any, seed: int) -> dict[str, Any]:
-        from ghvae.planning.trial import run_trial
-
         controller, env = self.build(task)
         record = self.spec.record_dir is not None
         result, frames = run_trial(
@@ -213,21 +153,7 @@ class _Worker:
         self._built.clear()
 
 
-def write_trial_record(
-    directory: Path, index: int, task: Any, result: Any, frames: Any, env: Any
-) -> dict[str, str]:
-    """trial-NNN-epE.mp4 ([executed | goal | predicted]) and .mcap (through ghvae.data.mcap_io)."""
-    from ghvae.planning.trial import write_trial_mp4
-
-    stem = directory / f"trial-{index:03d}-ep{int(task.episode_index)}"
-    write_trial_mp4(stem.with_suffix(".mp4"), frames, fps=float(getattr(env, "fps", 10.0)))
-    paths = {"mp4": str(stem.with_suffix(".mp4"))}
-    from ghvae.planning.record import write_trial_mcap
-
-    paths["mcap"] = str(write_trial_mcap(stem.with_suffix(".mcap"), task, result, frames, env))
-    return paths
-
-
+# -- worker processes -------------------------------------------------------------------------------
 _WORKER: _Worker | None = None
 
 
@@ -235,8 +161,6 @@ def die_with_parent() -> None:
     """Make this process end when the one that started it does (killed, out of memory): a trial worker
     left behind would go on burning a core for nobody. Linux only (prctl PR_SET_PDEATHSIG)."""
     if sys.platform.startswith("linux"):
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
 
 
@@ -255,6 +179,32 @@ def _run_in_worker(index: int, task: Any, seed: int) -> dict[str, Any]:
     return _WORKER.run(index, task, seed)
 
 
+def _run_trials(
+    spec: PlanSpec,
+    schedule: list[tuple[int, Any, int]],
+    workers: int,
+    done: Callable[[dict[str, Any]], None],
+) -> None:
+    """Each scheduled trial's result to `done`: in this process for one worker, else in a spawned pool."""
+    if workers == 1:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(spec.threads)
+        worker = _Worker(spec)
+        try:
+            for index, task, seed in schedule:
+                done(worker.run(index, task, seed))
+        finally:
+            worker.close()
+            torch.set_num_threads(threads)
+        return
+    context = multiprocessing.get_context("spawn")  # MuJoCo GL and torch threads do not survive fork
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(spec,)) as pool:
+        futures = [pool.submit(_run_in_worker, index, task, seed) for index, task, seed in schedule]
+        for future in as_completed(futures):
+            done(future.result())
+
+
+# -- the evaluation ---------------------------------------------------------------------------------
 def trial_schedule(tasks: Sequence[Any], trials: int | None, seed: int) -> list[tuple[int, Any, int]]:
     """(trial index, task, seed): the tasks in order, cycled with the next seed when trials exceed them."""
     if not tasks:
@@ -267,8 +217,6 @@ def trial_schedule(tasks: Sequence[Any], trials: int | None, seed: int) -> list[
 
 def aggregate_trials(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Success rate ± binomial standard error, mean final distance ± s.e., mean seconds per re-plan."""
-    from ghvae.metrics import mean_and_stderr
-
     n = len(results)
     successes = sum(bool(r["success"]) for r in results)
     final, final_se = mean_and_stderr([r["final_distance"] for r in results])
@@ -300,8 +248,6 @@ def evaluate_planning(
     on_result: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Run the trials (in parallel processes where cores allow) and aggregate them."""
-    from ghvae.progress import StepProgress
-
     for task in tasks:
         if task.env != spec.env:
             raise GhvaeError(
@@ -327,33 +273,12 @@ def evaluate_planning(
         bar.update(len(results), {"success": rate})
 
     try:
-        if workers == 1:
-            threads = torch.get_num_threads()
-            torch.set_num_threads(spec.threads)
-            worker = _Worker(spec)
-            try:
-                for index, task, seed in schedule:
-                    done(worker.run(index, task, seed))
-            finally:
-                worker.close()
-                torch.set_num_threads(threads)
-        else:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            context = multiprocessing.get_context("spawn")  # MuJoCo GL and torch threads do not survive fork
-            with ProcessPoolExecutor(
-                workers, mp_context=context, initializer=_init_worker, initargs=(spec,)
-            ) as pool:
-                futures = [pool.submit(_run_in_worker, index, task, seed) for index, task, seed in schedule]
-                for future in as_completed(futures):
-                    done(future.result())
+        _run_trials(spec, schedule, workers, done)
     finally:
         bar.close()
     results.sort(key=lambda r: r["trial"])
-    summary = aggregate_trials(results)
     return {
-        **summary,
+        **aggregate_trials(results),
         "model": spec.model,
         "env": spec.env,
         "planner": spec.planner.to_dict(),
