@@ -169,7 +169,7 @@ def import_command(args: argparse.Namespace) -> int:
 
 
 def export_command(args: argparse.Namespace) -> int:
-    from ghvae.data.mcap_io import export_dataset_mcap
+    from ghvae.data.mcap_export import export_dataset_mcap
 
     if args.out.suffix != ".mcap":
         raise DataError(f"--out should name an .mcap file, got {args.out}")

@@ -18,7 +18,8 @@ import pytest
 from ghvae.data.frame_cache import decode_all
 from ghvae.data.lerobot_io import open_layout, read_columns
 from ghvae.data.mcap_import import import_mcap
-from ghvae.data.mcap_io import iter_decoded, list_topics, write_episode_mcap
+from ghvae.data.mcap_read import iter_decoded, list_topics
+from ghvae.data.mcap_write import write_episode_mcap
 from ghvae.data.windows import WindowDataset
 from ghvae.errors import DataError
 
@@ -249,7 +250,7 @@ def test_no_action_topic_gives_an_action_free_dataset(tmp_path: Path) -> None:
 
 
 def test_export_then_import_round_trips(tmp_path: Path) -> None:
-    from ghvae.data.mcap_io import export_dataset_mcap
+    from ghvae.data.mcap_export import export_dataset_mcap
 
     bags = []
     for i in range(2):
@@ -266,7 +267,7 @@ def test_export_then_import_round_trips(tmp_path: Path) -> None:
     assert topics["/camera/image"].schema == "foxglove.CompressedImage" and topics["/camera/image"].count == 9
     assert topics["/action"].count == 9
     # lossless at the MCAP level: PNG frames equal the dataset's decoded frames, actions are exact
-    from ghvae.data.mcap_io import image_from_message
+    from ghvae.data.mcap_messages import image_from_message
 
     images = [image_from_message(m, "test") for _, _, m in iter_decoded(exported, "/camera/image")]
     np.testing.assert_array_equal(np.stack(images).transpose(0, 3, 1, 2), _decoded(source))

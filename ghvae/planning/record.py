@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ghvae.data.mcap_io import write_episode_mcap
+from ghvae.data.mcap_write import write_episode_mcap
 from ghvae.planning.trial import write_trial_mp4
 
 PREDICTION_TOPIC = "/prediction/image"
@@ -18,7 +18,7 @@ GOAL_TOPIC = "/goal/image"
 def write_trial_record(
     directory: Path, index: int, task: Any, result: Any, frames: Any, env: Any
 ) -> dict[str, str]:
-    """trial-NNN-epE.mp4 ([executed | goal | predicted]) and .mcap (through ghvae.data.mcap_io)."""
+    """trial-NNN-epE.mp4 ([executed | goal | predicted]) and .mcap (through ghvae.data.mcap_write)."""
     stem = directory / f"trial-{index:03d}-ep{int(task.episode_index)}"
     write_trial_mp4(stem.with_suffix(".mp4"), frames, fps=float(getattr(env, "fps", 10.0)))
     paths = {"mp4": str(stem.with_suffix(".mp4"))}
