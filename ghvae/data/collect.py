@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from ghvae.data.calibration import default_steps, goal_calibration
 from ghvae.data.episodes import MOVED_THRESHOLD, EpisodeRecord, EpisodeSpec, run_episode
 from ghvae.data.meta import FORMAT, read_meta
 from ghvae.data.policies import POLICIES
@@ -220,6 +221,128 @@ def action_reduction(env: SimEnv) -> list[str]:
     return ["mean"] * env.action_dim
 
 
+def _checked_steps(
+    policy: str, action_stats: str | Path | None, episodes: int, steps: int | None, workers: int
+) -> int:
+    """The actions per episode (`steps`, else the policy's default), once every argument is valid."""
+    if policy not in POLICIES:
+        raise DataError(f"--policy must be one of {POLICIES}, got {policy!r}")
+    if action_stats is not None and policy != "goal":
+        raise DataError("--action-stats is recorded for planning on goal tasks: use it with --policy goal")
+    steps = default_steps(policy) if steps is None else steps
+    for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
+        if not isinstance(value, int) or value < 1:
+            raise DataError(f"--{name} must be a positive integer, got {value!r}")
+    return steps
+
+
+def _check_collectable(probe: SimEnv, env: str, policy: str) -> None:
+    """Refuse an environment a LeRobot dataset cannot hold or the policy cannot drive; warn of one the
+    explore policy can drive only with random actions."""
+    fps = probe.fps
+    if abs(fps - round(fps)) > 1e-6:
+        raise DataError(
+            f"{env} steps at {fps:g} Hz; a LeRobot dataset needs a whole number of frames per second "
+            "(choose action_repeat so that it is one)"
+        )
+    problem = probe.scripting_problem
+    if problem is not None and policy == "goal":
+        raise DataError(
+            f"the scripted goal policy cannot drive {env}: {problem}. Name the missing parts with "
+            "--env-kwarg (see the README's Data section), or use --policy explore (random actions)"
+        )
+    if problem is not None:
+        warnings.warn(  # stacklevel 3: the caller of collect_dataset
+            f"exploring {env} with random actions only (no pushes or grasps): {problem}", stacklevel=3
+        )
+
+
+def _run_meta(probe: SimEnv, env: str, resolution: int) -> dict[str, Any]:
+    """What ghvae.json records of the environment: how to make it again, its layout and actions."""
+    make_kwargs = dict(probe.make_kwargs)
+    make_kwargs.pop("resolution", None)
+    return {
+        "source": "collect",
+        "env": env,
+        "env_kwargs": {"resolution": resolution, **make_kwargs},
+        "camera": probe.camera,
+        "image_key": image_key_for(probe.camera),
+        "fps": int(round(probe.fps)),
+        "robot_type": probe.backend.robot_type,
+        "action_names": probe.action_names,
+        "action_reduce": action_reduction(probe),
+        "physics_state": probe.state_layout(),
+        "physics_key": PHYSICS_KEY,
+        "object_names": probe.object_names,
+        "moved_threshold": MOVED_THRESHOLD,
+    }
+
+
+def _dataset_writer(
+    out: Path,
+    run_meta: dict[str, Any],
+    features: dict[str, dict[str, Any]],
+    planning: dict[str, Any] | None,
+    run: dict[str, Any],
+    moved: list[bool],
+) -> LeRobotWriter:
+    """A writer that appends only to a dataset of the same environment and features, and records this
+    run (`run`: kind, policy, seed, steps, workers; `moved`: filled in as episodes are written)."""
+    env = run_meta["env"]
+
+    def check_existing(meta: dict[str, Any], info: dict[str, Any]) -> None:
+        for key in ("env", "env_kwargs", "physics_state"):
+            if meta.get(key) != run_meta[key]:
+                raise DataError(
+                    f"{out} holds a dataset of {meta.get('env')} {meta.get('env_kwargs')}; this run "
+                    f"collects {env} {run_meta['env_kwargs']} ({key} differs): append only with the same "
+                    "environment, "
+                    "or choose another directory"
+                )
+        if _comparable(info["features"]) != _comparable(features):
+            raise DataError(
+                f"{out} has other features than this collection would write; choose another directory"
+            )
+
+    def update_meta(existing: dict[str, Any] | None, first: int) -> dict[str, Any]:
+        runs = list((existing or {}).get("runs", []))
+        runs.append(
+            {
+                "kind": "collect",
+                "policy": run["policy"],
+                "seed": run["seed"],
+                "steps": run["steps"],
+                "first_episode": first,
+                "episodes": len(moved),
+                "moved_episodes": int(sum(moved)),
+                "moved_share": float(np.mean(moved)) if moved else 0.0,
+                "workers": run["workers"],
+                "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            }
+        )
+        total = sum(r["episodes"] for r in runs)
+        share = sum(r["moved_episodes"] for r in runs) / total if total else 0.0
+        record = {"planning": planning} if planning is not None else {}
+        return {
+            **(existing or {}),
+            **run_meta,
+            **record,
+            "format": FORMAT,
+            "runs": runs,
+            "moved_share": share,
+        }
+
+    return LeRobotWriter(
+        out,
+        features=features,
+        fps=run_meta["fps"],
+        robot_type=run_meta["robot_type"],
+        check_existing=check_existing,
+        update_meta=update_meta,
+        video=NEAR_LOSSLESS_VIDEO,
+    )
+
+
 def collect_dataset(
     env: str,
     out: Path,
@@ -241,16 +364,7 @@ def collect_dataset(
     `steps` defaults by policy (`calibration.default_steps`). A goal collection also records the planning
     calibration (`ghvae.data.calibration`), with the action statistics of the dataset `action_stats`
     when given, else of the exploration policy; an append keeps the record already there."""
-    from ghvae.data.calibration import default_steps, goal_calibration
-
-    if policy not in POLICIES:
-        raise DataError(f"--policy must be one of {POLICIES}, got {policy!r}")
-    if action_stats is not None and policy != "goal":
-        raise DataError("--action-stats is recorded for planning on goal tasks: use it with --policy goal")
-    steps = default_steps(policy) if steps is None else steps
-    for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
-        if not isinstance(value, int) or value < 1:
-            raise DataError(f"--{name} must be a positive integer, got {value!r}")
+    steps = _checked_steps(policy, action_stats, episodes, steps, workers)
     out = Path(out)
     env_kwargs = dict(env_kwargs or {})
     try:
@@ -258,99 +372,15 @@ def collect_dataset(
     except GhvaeError as error:
         raise DataError(str(error)) from None
     try:
-        fps = probe.fps
-        if abs(fps - round(fps)) > 1e-6:
-            raise DataError(
-                f"{env} steps at {fps:g} Hz; a LeRobot dataset needs a whole number of frames per second "
-                "(choose action_repeat so that it is one)"
-            )
-        problem = probe.scripting_problem
-        if problem is not None and policy == "goal":
-            raise DataError(
-                f"the scripted goal policy cannot drive {env}: {problem}. Name the missing parts with "
-                "--env-kwarg (see the README's Data section), or use --policy explore (random actions)"
-            )
-        if problem is not None:
-            warnings.warn(
-                f"exploring {env} with random actions only (no pushes or grasps): {problem}", stacklevel=2
-            )
-        make_kwargs = dict(probe.make_kwargs)
-        make_kwargs.pop("resolution", None)
+        _check_collectable(probe, env, policy)
         features = collection_features(probe)
-        image_key = image_key_for(probe.camera)
-        run_meta = {
-            "source": "collect",
-            "env": env,
-            "env_kwargs": {"resolution": resolution, **make_kwargs},
-            "camera": probe.camera,
-            "image_key": image_key,
-            "fps": int(round(fps)),
-            "robot_type": probe.backend.robot_type,
-            "action_names": probe.action_names,
-            "action_reduce": action_reduction(probe),
-            "physics_state": probe.state_layout(),
-            "physics_key": PHYSICS_KEY,
-            "object_names": probe.object_names,
-            "moved_threshold": MOVED_THRESHOLD,
-        }
-
-        def check_existing(meta: dict[str, Any], info: dict[str, Any]) -> None:
-            for key in ("env", "env_kwargs", "physics_state"):
-                if meta.get(key) != run_meta[key]:
-                    raise DataError(
-                        f"{out} holds a dataset of {meta.get('env')} {meta.get('env_kwargs')}; this run "
-                        f"collects {env} {run_meta['env_kwargs']} ({key} differs): append only with the same "
-                        "environment, "
-                        "or choose another directory"
-                    )
-            if _comparable(info["features"]) != _comparable(features):
-                raise DataError(
-                    f"{out} has other features than this collection would write; choose another directory"
-                )
-
-        existing_meta = read_meta(out)
-        planning = (existing_meta or {}).get("planning")
+        run_meta = _run_meta(probe, env, resolution)
+        planning = (read_meta(out) or {}).get("planning")
         if policy == "goal" and (planning is None or action_stats is not None):
             planning = goal_calibration(probe, action_stats)
         moved: list[bool] = []
-
-        def update_meta(existing: dict[str, Any] | None, first: int) -> dict[str, Any]:
-            runs = list((existing or {}).get("runs", []))
-            runs.append(
-                {
-                    "kind": "collect",
-                    "policy": policy,
-                    "seed": seed,
-                    "steps": steps,
-                    "first_episode": first,
-                    "episodes": len(moved),
-                    "moved_episodes": int(sum(moved)),
-                    "moved_share": float(np.mean(moved)) if moved else 0.0,
-                    "workers": workers,
-                    "created": datetime.now(UTC).isoformat(timespec="seconds"),
-                }
-            )
-            total = sum(r["episodes"] for r in runs)
-            share = sum(r["moved_episodes"] for r in runs) / total if total else 0.0
-            record = {"planning": planning} if planning is not None else {}
-            return {
-                **(existing or {}),
-                **run_meta,
-                **record,
-                "format": FORMAT,
-                "runs": runs,
-                "moved_share": share,
-            }
-
-        writer = LeRobotWriter(
-            out,
-            features=features,
-            fps=int(round(fps)),
-            robot_type=probe.backend.robot_type,
-            check_existing=check_existing,
-            update_meta=update_meta,
-            video=NEAR_LOSSLESS_VIDEO,
-        )
+        run = {"policy": policy, "seed": seed, "steps": steps, "workers": workers}
+        writer = _dataset_writer(out, run_meta, features, planning, run, moved)
         specs = [EpisodeSpec(writer.first_episode + i, seed, policy, steps) for i in range(episodes)]
         sim_seconds, frames = 0.0, 0
         with writer:
@@ -364,7 +394,9 @@ def collect_dataset(
                 for done, record in enumerate(
                     iter_episodes(specs, workers, env, env_kwargs, resolution, local_env=local), 1
                 ):
-                    writer.add_episode(stack_frames(_record_columns(record, image_key, has_objects)), policy)
+                    writer.add_episode(
+                        stack_frames(_record_columns(record, run_meta["image_key"], has_objects)), policy
+                    )
                     moved.append(record.max_displacement >= MOVED_THRESHOLD)
                     sim_seconds += record.seconds
                     frames += len(record.frames)
