@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ghvae.errors import GhvaeError
+from orchestrator.run_record import resolve_checkpoint
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -217,7 +218,7 @@ def evaluate_plan(request: PlanEvaluation) -> tuple[dict[str, Any], Any]:
 
     # Mesa's software rasteriser would start a thread per core for each 64x64 frame; one is faster here.
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    from ghvae.evaluation import PlanSpec, evaluate_planning, resolve_checkpoint
+    from ghvae.planning.evaluation import PlanSpec, evaluate_planning
 
     if (request.checkpoint is None) == (request.model is None):
         raise GhvaeError("give either a checkpoint/run directory or --model oracle|random (exactly one)")
@@ -251,7 +252,7 @@ def evaluate_plan(request: PlanEvaluation) -> tuple[dict[str, Any], Any]:
 
 
 def plan_summary(r: dict[str, Any]) -> str:
-    from ghvae.evaluation import model_label
+    from ghvae.planning.evaluation import model_label
 
     env = "" if r["env_success_rate"] is None else f", env success {r['env_success_rate']:.0%}"
     return (
@@ -324,10 +325,11 @@ def evaluate_video_checkpoint(
     grid_dir: Path,
 ) -> dict[str, Any]:
     """`ghvae eval video` and the `eval-video` job: metrics of a checkpoint over held-out windows."""
-    from ghvae.evaluation import checkpoint_context, load_checkpoint
+    from ghvae.checkpoint import checkpoint_context, load_predictor
     from ghvae.video_eval import evaluate_video
 
-    model, manifest, path = load_checkpoint(checkpoint)
+    path = resolve_checkpoint(checkpoint)
+    model, manifest = load_predictor(path)
     context = checkpoint_context(manifest, context)
     dataset = open_video_dataset(
         dataset_name,
