@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from torch import nn
 from torch._subclasses.fake_tensor import FakeTensor, FakeTensorMode
 
 from ghvae.config import ModelConfig
@@ -333,37 +334,66 @@ def _profile(
         step()
         tag_state()
         hook.remove()
-        breakdown = tracker.breakdown()
-        frozen = [p for p in model.parameters() if id(p) not in trainable]
-        frozen_state = [
-            t for p in frozen for t in optimizer.state.get(p, {}).values() if isinstance(t, torch.Tensor)
-        ]
-        result = StepProfile(
-            variant=variant.name,
-            modules=config.num_modules,
+        result = _step_profile(
+            config,
+            variant,
+            model,
+            params,
+            optimizer,
+            tracker,
+            start_bytes,
+            real_warmup,
             mode="estimate" if fake else "tracked",
             device="cuda (emulated on cpu)" if emulated else device.type,
-            peak_bytes=tracker.peak.bytes,
-            start_bytes=start_bytes,
-            breakdown={name: breakdown[name] for name in CATEGORIES},
-            peak_phase=tracker.peak.phase,
-            peak_op=tracker.peak.op,
-            params=sum(p.numel() for p in model.parameters()),
-            trainable_params=sum(p.numel() for p in params),
-            trainable_param_bytes=_nbytes(params),
-            frozen_param_bytes=_nbytes(frozen),
-            frozen_grad_bytes=_nbytes(p.grad for p in frozen if p.grad is not None),
-            frozen_optimizer_bytes=_nbytes(frozen_state),
-            seconds=0.0,
-            source="storage_tracker",
-            extra={
-                "trainable_without_grad": sum(p.grad is None for p in params),
-                "trainable_tensors": len(params),
-                "real_warmup": real_warmup,
-            },
         )
         tracker.close()
     return result
+
+
+def _step_profile(
+    config: ModelConfig,
+    variant: Variant,
+    model: nn.Module,
+    params: list[nn.Parameter],
+    optimizer: torch.optim.Optimizer,
+    tracker: StorageTracker,
+    start_bytes: int,
+    real_warmup: bool,
+    *,
+    mode: str,
+    device: str,
+) -> StepProfile:
+    """What the tracker saw at the profiled step's peak, and where the model's bytes sit."""
+    breakdown = tracker.breakdown()
+    trainable = {id(p) for p in params}
+    frozen = [p for p in model.parameters() if id(p) not in trainable]
+    frozen_state = [
+        t for p in frozen for t in optimizer.state.get(p, {}).values() if isinstance(t, torch.Tensor)
+    ]
+    return StepProfile(
+        variant=variant.name,
+        modules=config.num_modules,
+        mode=mode,
+        device=device,
+        peak_bytes=tracker.peak.bytes,
+        start_bytes=start_bytes,
+        breakdown={name: breakdown[name] for name in CATEGORIES},
+        peak_phase=tracker.peak.phase,
+        peak_op=tracker.peak.op,
+        params=sum(p.numel() for p in model.parameters()),
+        trainable_params=sum(p.numel() for p in params),
+        trainable_param_bytes=_nbytes(params),
+        frozen_param_bytes=_nbytes(frozen),
+        frozen_grad_bytes=_nbytes(p.grad for p in frozen if p.grad is not None),
+        frozen_optimizer_bytes=_nbytes(frozen_state),
+        seconds=0.0,
+        source="storage_tracker",
+        extra={
+            "trainable_without_grad": sum(p.grad is None for p in params),
+            "trainable_tensors": len(params),
+            "real_warmup": real_warmup,
+        },
+    )
 
 
 def _release_memory(device: str) -> None:
