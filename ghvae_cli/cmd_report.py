@@ -178,7 +178,29 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
         "",
     ]
 
-    lines += ["## Jobs", ""]
+    lines += jobs_section(jobs)
+    videos = {}
+    for job in jobs:
+        if job["kind"] == "eval-video" and (result := job_result(job)):
+            model_job = job["deps"][0]
+            videos[model_job] = (job, result)
+    lines += stages_section(jobs, videos, run_dir)
+    lines += planning_section(jobs, run_dir)
+    lines += [
+        "## Memory",
+        "",
+        "Each stage's training steps, measured over the stage process's own baseline after its first step, "
+        "beside the profiler's estimate for the same configuration (`ghvae memory RUN`); one unit per "
+        "table, the paper's figures converted to it.",
+        "",
+    ]
+    lines += memory_section(run_dir, run_dir) + [""]
+    path = run_dir / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def jobs_section(jobs: list[dict[str, Any]]) -> list[str]:
     rows = []
     for job in jobs:
         duration = (job["ended"] - job["started"]) if job["started"] and job["ended"] else None
@@ -192,56 +214,41 @@ def build_report(run_id: str, runs_dir: Path) -> Path:
                 peak,
             ]
         )
-    lines += _table(["job", "kind", "state", "duration", "peak memory"], rows) + [""]
+    return ["## Jobs", "", *_table(["job", "kind", "state", "duration", "peak memory"], rows), ""]
 
-    videos = {}
-    for job in jobs:
-        if job["kind"] == "eval-video" and (result := job_result(job)):
-            model_job = job["deps"][0]
-            videos[model_job] = (job, result)
-    lines += stages_section(jobs, videos, run_dir)
+
+def planning_section(jobs: list[dict[str, Any]], run_dir: Path) -> list[str]:
+    """Each planning evaluation's success beside the references, and links to recorded trials."""
+    from orchestrator.store import job_result
 
     plans = [(j, r) for j in jobs if j["kind"] == "eval-plan" and (r := job_result(j))]
-    if plans:
-        lines += [
-            "## Planning",
-            "",
-            "Visual-foresight planning (random shooting, the paper's appendix B.2) on the tasks; "
-            "success: every moved object within tolerance of its goal.",
-            "",
-        ]
-        rows = []
-        for job, result in plans:
-            rows.append(
-                [
-                    job["id"].rsplit("-", 1)[-1],
-                    f"{_num(result.get('success_rate'), 2)} ± {_num(result.get('stderr'), 2)}",
-                    str(result.get("trials")),
-                    _num(result.get("mean_final_distance"), 3),
-                    _num(result.get("replan_seconds"), 2),
-                ]
-            )
-        lines += _table(
-            ["model", "success rate", "trials", "mean final distance (m)", "s per re-plan"], rows
-        ) + [""]
-        for job, _ in plans:
-            videos_dir = Path(job["work_dir"]) / "record"
-            for mp4 in sorted(videos_dir.glob("*.mp4"))[:2]:
-                lines.append(f"- [{job['id']}: {mp4.name}]({_link(mp4, run_dir)})")
-        lines.append("")
-
-    lines += [
-        "## Memory",
+    if not plans:
+        return []
+    lines = [
+        "## Planning",
         "",
-        "Each stage's training steps, measured over the stage process's own baseline after its first step, "
-        "beside the profiler's estimate for the same configuration (`ghvae memory RUN`); one unit per "
-        "table, the paper's figures converted to it.",
+        "Visual-foresight planning (random shooting, the paper's appendix B.2) on the tasks; "
+        "success: every moved object within tolerance of its goal.",
         "",
     ]
-    lines += memory_section(run_dir, run_dir) + [""]
-    path = run_dir / "report.md"
-    atomic_write_text(path, "\n".join(lines) + "\n")
-    return path
+    rows = []
+    for job, result in plans:
+        rows.append(
+            [
+                job["id"].rsplit("-", 1)[-1],
+                f"{_num(result.get('success_rate'), 2)} ± {_num(result.get('stderr'), 2)}",
+                str(result.get("trials")),
+                _num(result.get("mean_final_distance"), 3),
+                _num(result.get("replan_seconds"), 2),
+            ]
+        )
+    lines += _table(["model", "success rate", "trials", "mean final distance (m)", "s per re-plan"], rows)
+    lines.append("")
+    for job, _ in plans:
+        videos_dir = Path(job["work_dir"]) / "record"
+        for mp4 in sorted(videos_dir.glob("*.mp4"))[:2]:
+            lines.append(f"- [{job['id']}: {mp4.name}]({_link(mp4, run_dir)})")
+    return [*lines, ""]
 
 
 def report_command(args: argparse.Namespace) -> int:
