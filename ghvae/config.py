@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
@@ -27,6 +27,29 @@ class ModuleSpec:
 
 
 @dataclass(frozen=True)
+class SVGConfig:
+    """The SVG'-style baseline's widths (`model.svg`, see ghvae.svg), checked here so a typo fails at load."""
+
+    base_channels: int = 32  # the first convolution's width, doubled at each downsampling
+    conv_multiplier: int = 1  # M of Villegas et al.: scales every convolution
+    lstm_channels: int = 64
+    lstm_multiplier: int = 1  # K of Villegas et al.: scales every ConvLSTM
+    latent_channels: int = 8
+    downsamples: int = 3  # 64x64 frames -> 8x8 latent maps
+
+    def __post_init__(self) -> None:
+        for spec in dataclasses.fields(self):
+            value = getattr(self, spec.name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise GhvaeError(f"model.svg.{spec.name} must be an integer >= 1, got {value!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SVGConfig:
+        check_known_fields(cls, data, "model.svg")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     """A K-module GHVAE (or the SVG'-style baseline, `kind: svg`)."""
 
@@ -42,7 +65,14 @@ class ModelConfig:
     prior_state: bool = False  # the top-down projection also reads the prior's recurrent state (see model)
     output: str = "direct"  # the bottom decoder's frame: "direct", "composite" or "warp" (model.FrameHead)
     groups: int = 8  # GroupNorm groups (batch-size independent, so batch 1 behaves like batch 32)
-    svg: dict[str, Any] = field(default_factory=dict)  # baseline knobs, see ghvae.svg.SVGConfig
+    svg: SVGConfig | None = None  # kind: svg only; None: SVGConfig's defaults
+
+    def __post_init__(self) -> None:
+        # the section as YAML, JSON and older callers give it: a mapping, empty for none
+        if isinstance(self.svg, dict):
+            object.__setattr__(self, "svg", SVGConfig.from_dict(self.svg) if self.svg else None)
+        elif self.svg is not None and not isinstance(self.svg, SVGConfig):
+            raise GhvaeError(f"model.svg must be a mapping, got {self.svg!r}")
 
     @property
     def num_modules(self) -> int:
@@ -78,7 +108,9 @@ class ModelConfig:
         return dataclasses.replace(self, modules=self.modules[:num_modules])
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        data = dataclasses.asdict(self)
+        data["svg"] = data["svg"] or {}  # no section is an empty one, as before (job keys hash this mapping)
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:

@@ -8,31 +8,15 @@ and a decoder with skip connections from the last context frame. Width knobs as 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
 from ghvae.actions import ActionNormalization
-from ghvae.config import ModelConfig
+from ghvae.config import ModelConfig, SVGConfig
 from ghvae.distributions import Gaussian, reconstruction_nll
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 from ghvae.model import LossOutput, StepOptions
 from ghvae.precision import predicts_in_autocast
-
-
-@dataclass(frozen=True)
-class SVGConfig:
-    base_channels: int = 32
-    conv_multiplier: int = 1  # M
-    lstm_channels: int = 64
-    lstm_multiplier: int = 1  # K
-    latent_channels: int = 8
-    downsamples: int = 3  # 64x64 frames -> 8x8 latent maps
-
-    @classmethod
-    def from_model(cls, config: ModelConfig) -> SVGConfig:
-        return cls(**config.svg)
 
 
 class SVGEncoder(nn.Module):
@@ -82,7 +66,7 @@ class SVGPrime(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.svg = svg = SVGConfig.from_model(config)
+        self.svg = svg = config.svg or SVGConfig()
         widths = [svg.base_channels * svg.conv_multiplier * 2**i for i in range(svg.downsamples)]
         lstm = svg.lstm_channels * svg.lstm_multiplier
         z, a, h = svg.latent_channels, config.action_dim, widths[-1]
