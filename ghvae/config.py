@@ -14,6 +14,11 @@ import yaml
 from ghvae.errors import GhvaeError, check_known_fields
 
 OUTPUTS = ("direct", "composite", "warp")
+# Model kinds, as configurations know them before any model is built (plans are checked without torch);
+# ghvae.build.KINDS builds them. A hierarchical kind is a stack of `modules`, trainable module by module
+# (greedy stages); the others have one level and train end to end.
+HIERARCHICAL_KINDS = ("ghvae",)
+KINDS = (*HIERARCHICAL_KINDS, "svg")
 
 
 @dataclass(frozen=True)
@@ -53,7 +58,7 @@ class SVGConfig:
 class ModelConfig:
     """A K-module GHVAE (or the SVG'-style baseline, `kind: svg`)."""
 
-    kind: str = "ghvae"  # "ghvae" or "svg"
+    kind: str = "ghvae"  # one of KINDS
     resolution: int = 64
     modules: tuple[ModuleSpec, ...] = ()
     action_dim: int = 4  # 0 = action-free
@@ -78,10 +83,15 @@ class ModelConfig:
     def num_modules(self) -> int:
         return len(self.modules)
 
+    @property
+    def hierarchical(self) -> bool:
+        """A stack of `modules` trainable greedily (GHVAE), or one level trained end to end (SVG')."""
+        return self.kind in HIERARCHICAL_KINDS
+
     def validate(self) -> None:
-        if self.kind not in ("ghvae", "svg"):
-            raise GhvaeError(f"model.kind must be 'ghvae' or 'svg', got {self.kind!r}")
-        if self.kind == "ghvae":
+        if self.kind not in KINDS:
+            raise GhvaeError(f"model.kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.hierarchical:
             if not self.modules:
                 raise GhvaeError("model.modules: a GHVAE needs at least one module (K >= 1)")
             if self.resolution % (2 ** len(self.modules)):
@@ -184,10 +194,11 @@ def load_model_config(
             data["modules"] = modules
         else:
             data[key] = value
-    if num_modules is not None and data.get("kind", "ghvae") == "svg":
+    kind = data.get("kind", "ghvae")
+    if num_modules is not None and kind not in HIERARCHICAL_KINDS:
         if num_modules != 1:
             raise GhvaeError(
-                f"preset {preset!r} is the one-level SVG' baseline; set modules: 1, not {num_modules}"
+                f"preset {preset!r} is a one-level {kind!r} model; set modules: 1, not {num_modules}"
             )
     elif num_modules is not None:
         if num_modules < 1:

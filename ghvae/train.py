@@ -145,7 +145,7 @@ def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Paramet
     init — and the names of the tensors read from init).
     """
     model_config = ModelConfig.from_dict(config.model)
-    top = model_config.num_modules if model_config.kind == "ghvae" else 1
+    top = model_config.num_modules if model_config.hierarchical else 1
     if config.mode == "greedy" and top > 1 and config.init is None:
         raise GhvaeError(f"greedy stage {top} needs `init`: the checkpoint of stage {top - 1}")
     if config.mode == "e2e" and config.feature_cache:

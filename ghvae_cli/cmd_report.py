@@ -58,7 +58,7 @@ def memory_section(run_dir: Path, out_dir: Path) -> list[str]:
     estimates = [estimate_stage(r) for r in records]
     lines = ["```", format_stages(records, estimates).rstrip(), "```", ""]
     largest = max(records, key=lambda r: (r.config.num_modules, r.mode == "greedy"))  # the stages' batch
-    if largest.config.kind != "ghvae":
+    if not largest.config.hierarchical:
         return lines
     conditions = replace(
         PAPER_CONDITIONS,

@@ -272,10 +272,10 @@ def validate_plan_mapping(data: Any, source: str) -> Plan:
         config = model_config(plan)
     except GhvaeError as error:
         raise PlanError(f"{source}: model: {error}") from None
-    if config.kind == "svg" and plan.stages.mode == "greedy":
+    if not config.hierarchical and plan.stages.mode == "greedy":
         raise PlanError(
-            f"{source}: stages.mode: the SVG' baseline ({plan.model.preset}) has no modules to train greedily; "
-            "set stages.mode: end-to-end"
+            f"{source}: stages.mode: {plan.model.preset} is a one-level {config.kind!r} model, with no modules "
+            "to train greedily; set stages.mode: end-to-end"
         )
     if plan.stages.mode == "greedy" and plan.stages.feature_cache:
         cached = [k for k in range(2, plan.model.modules + 1) if plan.stages.for_module(k).rollout]

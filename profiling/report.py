@@ -238,7 +238,7 @@ def build_rows(
     built: dict[tuple, tuple] = {}
     for k, config in configs.items():
         for name in variants:
-            if VARIANTS[name].mode == "greedy" and config.kind != "ghvae":
+            if VARIANTS[name].mode == "greedy" and not config.hierarchical:
                 continue
             key = (k, _identity(config, VARIANTS[name], built))
             alias[(k, name)] = key

@@ -238,7 +238,7 @@ def profile_step(
     if mode not in MODES:
         raise GhvaeError(f"mode must be one of {MODES}, got {mode!r}")
     conditions.validate()
-    if variant.mode == "greedy" and config.kind != "ghvae":
+    if variant.mode == "greedy" and not config.hierarchical:
         raise GhvaeError(f"variant {variant.name} is greedy; a {config.kind!r} model trains end-to-end only")
     if mode != "estimate" and conditions.device == "cuda" and not torch.cuda.is_available():
         raise GhvaeError(f"mode {mode} on cuda needs a CUDA device; none is available (use --mode estimate)")
