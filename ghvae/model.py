@@ -11,8 +11,6 @@ the head, once a module is added above). Actions enter the prior only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
@@ -22,6 +20,7 @@ from ghvae.config import ModelConfig, ModuleSpec
 from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 from ghvae.precision import predicts_in_autocast
+from ghvae.video_model import LossOutput, StepOptions
 
 MASK_BIAS = 3.0  # a FrameHead's mask starts at sigmoid(3) = 0.95: a new model first copies its input
 
@@ -187,23 +186,6 @@ class GHVAEModule(nn.Module):
         self.encoder: Encoder | None = Encoder(in_channels, spec, config.groups)
         self.decoder = Decoder(in_channels, spec, config, is_bottom)
         self.latent: LatentHead | None = LatentHead(spec, config)
-
-
-@dataclass(frozen=True)
-class StepOptions:
-    """Memory trade-offs of one training step (the profiler weighs them; training may use them)."""
-
-    checkpoint_frozen_decoders: bool = False  # recompute frozen decoders' activations in backward
-    checkpoint_trainable: bool = False  # recompute trainable encoders, decoders and projection in backward
-    frozen_dtype: torch.dtype | None = None  # hold the frozen modules in e.g. bfloat16 (GHVAE.cast_frozen)
-
-
-@dataclass
-class LossOutput:
-    loss: torch.Tensor  # scalar: mean over the batch of sum over horizon steps of (recon + beta KL)
-    recon: torch.Tensor  # scalar: mean per-step reconstruction term
-    kl: torch.Tensor  # scalar: mean per-step KL (nats, summed over latent dims)
-    mse: torch.Tensor  # scalar: mean per-pixel squared error of the reconstructions
 
 
 class GHVAE(nn.Module):

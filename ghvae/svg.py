@@ -15,8 +15,8 @@ from ghvae.actions import ActionNormalization
 from ghvae.config import ModelConfig, SVGConfig
 from ghvae.distributions import Gaussian, reconstruction_nll
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
-from ghvae.model import LossOutput, StepOptions
 from ghvae.precision import predicts_in_autocast
+from ghvae.video_model import LossOutput, StepOptions
 
 
 class SVGEncoder(nn.Module):

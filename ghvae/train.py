@@ -37,10 +37,11 @@ from ghvae.distributed import (
 from ghvae.errors import GhvaeError, NonFiniteLossError, check_known_fields
 from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import StepPeak, peak_memory
-from ghvae.model import GHVAE, StepOptions
+from ghvae.model import GHVAE
 from ghvae.precision import autocast_dtype
 from ghvae.progress import StepProgress
 from ghvae.sources import open_dataset
+from ghvae.video_model import StepOptions
 
 MODES = ("greedy", "e2e")
 LR_SCHEDULES = ("constant", "cosine")

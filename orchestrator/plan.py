@@ -317,7 +317,7 @@ def _check_options(options: dict[str, Any], where: str) -> None:
         return
     import dataclasses
 
-    from ghvae.model import StepOptions
+    from ghvae.video_model import StepOptions
 
     known = {f.name for f in dataclasses.fields(StepOptions)}
     for name, value in options.items():

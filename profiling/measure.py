@@ -32,7 +32,7 @@ import torch
 
 from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
-from ghvae.model import StepOptions
+from ghvae.video_model import StepOptions
 from profiling.step import Conditions, Variant
 
 REPO = Path(__file__).resolve().parents[1]

@@ -17,7 +17,7 @@ import yaml
 
 from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
-from ghvae.model import StepOptions
+from ghvae.video_model import StepOptions
 from profiling.step import PAPER_CONDITIONS, Conditions, StepProfile, Variant, profile_step
 
 GB = 1e9

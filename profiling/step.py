@@ -31,8 +31,9 @@ from torch._subclasses.fake_tensor import FakeTensor, FakeTensorMode
 from ghvae.config import ModelConfig
 from ghvae.distributed import World
 from ghvae.errors import GhvaeError
-from ghvae.model import GHVAE, StepOptions
+from ghvae.model import GHVAE
 from ghvae.train import build_stage_model, stage_step
+from ghvae.video_model import StepOptions
 from profiling.tracker import (
     CATEGORIES,
     GRADIENTS,

@@ -9,8 +9,9 @@ import torch
 
 from ghvae.config import load_model_config
 from ghvae.errors import GhvaeError
-from ghvae.model import GHVAE, StepOptions
+from ghvae.model import GHVAE
 from ghvae.svg import SVGPrime
+from ghvae.video_model import StepOptions
 
 
 def make_batch(
