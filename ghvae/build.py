@@ -1,29 +1,21 @@
-"""One constructor for every model kind, so checkpoints and plans name a config, not a class."""
+"""The registry of model kinds, so checkpoints and plans name a config, not a class.
+
+A kind registers its constructor here; its configuration (its name in `ghvae.config.KINDS`, whether it is
+hierarchical, its own section such as `model.svg`) lives in `ghvae.config`, which plans read without torch.
+"""
 
 from __future__ import annotations
 
-from torch import nn
+from collections.abc import Callable
 
 from ghvae.config import ModelConfig
+from ghvae.model import GHVAE
+from ghvae.svg import SVGPrime
+from ghvae.video_model import VideoModel
+
+KINDS: dict[str, Callable[[ModelConfig], VideoModel]] = {"ghvae": GHVAE, "svg": SVGPrime}
 
 
-def build_model(config: ModelConfig) -> nn.Module:
+def build_model(config: ModelConfig) -> VideoModel:
     config.validate()
-    if config.kind == "svg":
-        from ghvae.svg import SVGPrime
-
-        return SVGPrime(config)
-    from ghvae.model import GHVAE
-
-    return GHVAE(config)
-
-
-def model_parts(model: nn.Module) -> dict[str, nn.Module]:
-    """The files a checkpoint holds: one per GHVAE module (so frozen modules are copied bit for bit)."""
-    from ghvae.model import GHVAE
-
-    if isinstance(model, GHVAE):
-        parts: dict[str, nn.Module] = {f"module_{k}": m for k, m in enumerate(model.stack, start=1)}
-        parts["actions"] = model.actions
-        return parts
-    return {"model": model}
+    return KINDS[config.kind](config)

@@ -16,12 +16,12 @@ from typing import Any
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
-from torch import nn
 
-from ghvae.build import build_model, model_parts
+from ghvae.build import build_model
 from ghvae.config import ModelConfig
 from ghvae.errors import CheckpointError
 from ghvae.fileio import atomic_directory, sha256_file
+from ghvae.video_model import VideoModel
 
 FORMAT = "ghvae-checkpoint/1"
 MANIFEST = "manifest.json"
@@ -29,7 +29,7 @@ MANIFEST = "manifest.json"
 
 def save_checkpoint(
     path: Path,
-    model: nn.Module,
+    model: VideoModel,
     info: dict[str, Any],
     *,
     parts: list[str] | None = None,
@@ -41,7 +41,7 @@ def save_checkpoint(
     parts: which of the model's parts to write from memory (default all); copy_from: part -> an existing
     checkpoint directory whose file for that part is copied byte for byte instead.
     """
-    all_parts = model_parts(model)
+    all_parts = model.parts()
     chosen = list(all_parts) if parts is None else parts
     copy_from = copy_from or {}
 
@@ -125,12 +125,12 @@ def verify_checkpoint(path: Path, names: list[str] | None = None) -> dict[str, A
     return manifest
 
 
-def load_weights(path: Path, model: nn.Module, parts: list[str] | None = None) -> list[str]:
+def load_weights(path: Path, model: VideoModel, parts: list[str] | None = None) -> list[str]:
     """Load the named parts (default: all the model has) from `path`; returns the tensor names read.
 
     Only tensors the model holds are read, so a dropped encoder is never loaded.
     """
-    model_part_map = model_parts(model)
+    model_part_map = model.parts()
     chosen = list(model_part_map) if parts is None else parts
     files = [f"{name}.safetensors" for name in chosen]
     manifest = verify_checkpoint(path, files)
@@ -162,13 +162,12 @@ def load_weights(path: Path, model: nn.Module, parts: list[str] | None = None) -
     return loaded
 
 
-def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[nn.Module, dict[str, Any]]:
+def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[VideoModel, dict[str, Any]]:
     """A checkpoint as a ready-to-predict model (eval mode, unused latent heads dropped)."""
     manifest = read_manifest(path)
     config = ModelConfig.from_dict(manifest["config"])
     model = build_model(config)
-    if hasattr(model, "drop_unused"):
-        model.drop_unused()
+    model.drop_unused()
     load_weights(path, model)
     return model.to(device).eval(), manifest
 

@@ -65,8 +65,6 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any], 
 
     resolved = resolve_checkpoint(path)
     model, manifest = load_model(resolved)
-    if not hasattr(model, "predict"):
-        raise GhvaeError(f"{resolved} holds a {type(model).__name__}, which has no predict call")
     return model, manifest, resolved
 
 

@@ -189,6 +189,8 @@ class GHVAEModule(nn.Module):
 
 
 class GHVAE(nn.Module):
+    """The `VideoModel` of kind "ghvae"."""
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         config.validate()
@@ -205,7 +207,18 @@ class GHVAE(nn.Module):
     def num_modules(self) -> int:
         return len(self.stack)
 
+    def parts(self) -> dict[str, nn.Module]:
+        parts: dict[str, nn.Module] = {f"module_{k}": m for k, m in enumerate(self.stack, start=1)}
+        parts["actions"] = self.actions
+        return parts
+
     # -- training modes -------------------------------------------------------------------------
+    def set_stage(self, greedy: bool) -> tuple[list[nn.Parameter], list[str]]:
+        """Greedy: the top module trains, those below are frozen; else every module (not `actions`)."""
+        if greedy:
+            return self.set_greedy_stage(self.num_modules), [f"module_{self.num_modules}"]
+        return self.set_end_to_end(), [name for name in self.parts() if name != "actions"]
+
     def set_greedy_stage(self, k: int) -> list[nn.Parameter]:
         """Stage k: modules 1..k-1 frozen (no grad, eval mode); returns module k's parameters only."""
         if not 1 <= k <= self.num_modules:

@@ -14,6 +14,7 @@ from torch import nn
 from ghvae.actions import ActionNormalization
 from ghvae.config import ModelConfig, SVGConfig
 from ghvae.distributions import Gaussian, reconstruction_nll
+from ghvae.errors import GhvaeError
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 from ghvae.precision import predicts_in_autocast
 from ghvae.video_model import LossOutput, StepOptions
@@ -63,6 +64,8 @@ class SVGDecoder(nn.Module):
 
 
 class SVGPrime(nn.Module):
+    """The `VideoModel` of kind "svg": one level, trained end to end, so nothing is frozen or dropped."""
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
@@ -80,10 +83,22 @@ class SVGPrime(nn.Module):
         self.actions = ActionNormalization(a)
 
     num_modules = 1
+    frozen = 0
 
-    def set_end_to_end(self) -> list[nn.Parameter]:
+    def parts(self) -> dict[str, nn.Module]:
+        return {"model": self}
+
+    def set_stage(self, greedy: bool) -> tuple[list[nn.Parameter], list[str]]:
+        if greedy:
+            raise GhvaeError("greedy stages need a GHVAE model; train the SVG' baseline with mode: e2e")
         self.train()
-        return list(self.parameters())
+        return list(self.parameters()), ["model"]
+
+    def drop_unused(self, cached_levels: int = 0) -> None:
+        """Nothing to drop: one level has no lower latent heads, and no stage caches its encoder's features."""
+
+    def cast_frozen(self, dtype: torch.dtype) -> None:
+        """Nothing to cast: nothing is frozen."""
 
     @staticmethod
     def _gaussian(out: torch.Tensor) -> Gaussian:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ghvae.build import build_model, model_parts
+from ghvae.build import build_model
 from ghvae.checkpoint import load_optimizer, load_weights, read_manifest, save_checkpoint
 from ghvae.config import ModelConfig
 from ghvae.distributed import (
@@ -37,11 +37,10 @@ from ghvae.distributed import (
 from ghvae.errors import GhvaeError, NonFiniteLossError, check_known_fields
 from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import StepPeak, peak_memory
-from ghvae.model import GHVAE
 from ghvae.precision import autocast_dtype
 from ghvae.progress import StepProgress
 from ghvae.sources import open_dataset
-from ghvae.video_model import StepOptions
+from ghvae.video_model import StepOptions, VideoModel
 
 MODES = ("greedy", "e2e")
 LR_SCHEDULES = ("constant", "cosine")
@@ -119,27 +118,19 @@ class StageConfig:
 # -- the model of a stage ---------------------------------------------------------------------------
 def build_stage_model(
     model_config: ModelConfig, mode: str, cached_levels: int = 0
-) -> tuple[nn.Module, list[nn.Parameter], list[str]]:
+) -> tuple[VideoModel, list[nn.Parameter], list[str]]:
     """The model as a stage holds it (frozen modules, dropped parts), before any weights are loaded.
 
     Returns (model, trainable params, the checkpoint parts the stage trains). The memory profiler builds
     its stages with this too, so what it measures is what training holds.
     """
     model = build_model(model_config)
-    if mode == "greedy":
-        if not isinstance(model, GHVAE):
-            raise GhvaeError("greedy stages need a GHVAE model; train the SVG' baseline with mode: e2e")
-        params = model.set_greedy_stage(model.num_modules)
-        trained = [f"module_{model.num_modules}"]
-    else:
-        params = model.set_end_to_end()
-        trained = [name for name in model_parts(model) if name != "actions"]
-    if hasattr(model, "drop_unused"):
-        model.drop_unused(cached_levels)
+    params, trained = model.set_stage(greedy=mode == "greedy")
+    model.drop_unused(cached_levels)
     return model, params, trained
 
 
-def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Parameter], list[str], list[str]]:
+def prepare_stage_model(config: StageConfig) -> tuple[VideoModel, list[nn.Parameter], list[str], list[str]]:
     """Build the stage's model, freeze what the mode freezes, load `init`.
 
     Returns (model, trainable params, the checkpoint parts this stage trains — the others are copied from
@@ -164,20 +155,20 @@ def prepare_stage_model(config: StageConfig) -> tuple[nn.Module, list[nn.Paramet
     if config.init is not None:
         init_manifest = read_manifest(Path(config.init))
         available = {name.removesuffix(".safetensors") for name in init_manifest["files"]}
-        wanted = [name for name in model_parts(model) if name not in trained or name in available]
+        wanted = [name for name in model.parts() if name not in trained or name in available]
         missing = [name for name in wanted if name not in available]
         if missing:
             raise GhvaeError(f"init checkpoint {config.init} lacks {missing}: it has {sorted(available)}")
         loaded = load_weights(Path(config.init), model, wanted)
     options = config.step_options()
-    if options.frozen_dtype is not None and isinstance(model, GHVAE):
+    if options.frozen_dtype is not None:
         model.cast_frozen(options.frozen_dtype)
     return model, params, trained, loaded
 
 
 # -- one step (training and the memory profiler) ------------------------------------------------------
 def stage_step(
-    model: nn.Module,
+    model: VideoModel,
     optimizer: torch.optim.Optimizer,
     params: list[nn.Parameter],
     batch: dict[str, Any],
@@ -231,7 +222,7 @@ def collate(dataset: Any, indices: list[int], cache: Any = None) -> dict[str, An
 
 @torch.no_grad()
 def evaluate(
-    model: nn.Module,
+    model: VideoModel,
     dataset: Any,
     *,
     context: int,
@@ -359,9 +350,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
     started = time.time()
     # Every checkpoint (in-stage or final) holds all parts, so each loads as a model; frozen parts are
     # linked or copied from init byte for byte.
-    copy_from = {
-        name: Path(config.init) for name in model_parts(model) if name not in trained and config.init
-    }
+    copy_from = {name: Path(config.init) for name in model.parts() if name not in trained and config.init}
     try:
         for step in range(start_step, config.steps):
             for group in optimizer.param_groups:

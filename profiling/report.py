@@ -147,7 +147,7 @@ def _identity(config: ModelConfig, variant: Variant, built: dict[tuple, tuple] |
             tuple(sorted(names[id(p)] for p in params)),
             tuple(sorted(names.values())),
             cached,
-            getattr(model, "frozen", 0),
+            model.frozen,
         )
         if built is None:
             return (*entry, variant.options)

@@ -1,7 +1,7 @@
 """One real training step of a stage, profiled: the project's model, loss and `ghvae.train.stage_step`.
 
 The stage is built the way `ghvae.train.prepare_stage_model` builds it (the same model methods in the
-same order: `set_greedy_stage` / `set_end_to_end`, `drop_unused`, `cast_frozen`), minus loading `init`:
+same order: `set_stage`, `drop_unused`, `cast_frozen`), minus loading `init`:
 the weights' values do not change memory, and `estimate` has no values at all. The optimizer is the
 AdamW that `ghvae.train` makes. The profiled step is a steady-state one: in training every step after
 the first starts with Adam's `exp_avg`/`exp_avg_sq` and the previous step's gradients alive, which a
@@ -31,9 +31,8 @@ from torch._subclasses.fake_tensor import FakeTensor, FakeTensorMode
 from ghvae.config import ModelConfig
 from ghvae.distributed import World
 from ghvae.errors import GhvaeError
-from ghvae.model import GHVAE
 from ghvae.train import build_stage_model, stage_step
-from ghvae.video_model import StepOptions
+from ghvae.video_model import StepOptions, VideoModel
 from profiling.tracker import (
     CATEGORIES,
     GRADIENTS,
@@ -162,13 +161,11 @@ class _EstimateTracker(StorageTracker):
         return super().__torch_dispatch__(func, types, args, kwargs)
 
 
-def build_stage(
-    config: ModelConfig, variant: Variant
-) -> tuple[torch.nn.Module, list[torch.nn.Parameter], int]:
+def build_stage(config: ModelConfig, variant: Variant) -> tuple[VideoModel, list[torch.nn.Parameter], int]:
     """The stage's model as training holds it (see the module docstring); returns (model, params, cached)."""
     cached = config.num_modules - 1 if variant.cache else 0
     model, params, _ = build_stage_model(config, variant.mode, cached)
-    if variant.options.frozen_dtype is not None and isinstance(model, GHVAE):
+    if variant.options.frozen_dtype is not None:
         model.cast_frozen(variant.options.frozen_dtype)
     return model, params, cached
 

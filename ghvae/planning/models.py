@@ -18,6 +18,7 @@ import torch
 from ghvae.errors import GhvaeError
 from ghvae.planning.actions import ActionDistribution
 from ghvae.planning.planners import Plan, PlannerConfig, make_planner
+from ghvae.video_model import VideoModel
 
 
 @dataclass
@@ -81,7 +82,7 @@ class CheckpointPredictor:
     re-plan is a single `predict(context [N, C, ...], actions [N, T, A], 1)`.
     """
 
-    def __init__(self, model: torch.nn.Module, context: int = 2) -> None:
+    def __init__(self, model: VideoModel, context: int = 2) -> None:
         if context < 1:
             raise GhvaeError(f"the planning context must be at least 1 frame, got {context}")
         self.model, self.context = model, context
