@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ghvae.errors import GhvaeError
+from ghvae.video_model import VideoModel
 
 
 @dataclass(frozen=True)
@@ -136,13 +137,9 @@ def uniform_distribution(
     )
 
 
-def distribution_from_model(model: Any, env: Any) -> ActionDistribution:
+def distribution_from_model(model: VideoModel, env: Any) -> ActionDistribution:
     """The model's own training-data statistics (its ActionNormalization buffers), the env's bounds."""
-    norm = getattr(model, "actions", None)
-    if norm is None:
-        raise GhvaeError(
-            f"{type(model).__name__} has no action statistics (`actions`); is it action-conditioned?"
-        )
+    norm = model.actions
     return distribution_from_stats(
         norm.mean.detach().cpu().numpy(),
         norm.std.detach().cpu().numpy(),
