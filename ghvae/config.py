@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
@@ -14,6 +14,11 @@ import yaml
 from ghvae.errors import GhvaeError, check_known_fields
 
 OUTPUTS = ("direct", "composite", "warp")
+# Model kinds, as configurations know them before any model is built (plans are checked without torch);
+# ghvae.build.KINDS builds them. A hierarchical kind is a stack of `modules`, trainable module by module
+# (greedy stages); the others have one level and train end to end.
+HIERARCHICAL_KINDS = ("ghvae",)
+KINDS = (*HIERARCHICAL_KINDS, "svg")
 
 
 @dataclass(frozen=True)
@@ -27,10 +32,33 @@ class ModuleSpec:
 
 
 @dataclass(frozen=True)
+class SVGConfig:
+    """The SVG'-style baseline's widths (`model.svg`, see ghvae.svg), checked here so a typo fails at load."""
+
+    base_channels: int = 32  # the first convolution's width, doubled at each downsampling
+    conv_multiplier: int = 1  # M of Villegas et al.: scales every convolution
+    lstm_channels: int = 64
+    lstm_multiplier: int = 1  # K of Villegas et al.: scales every ConvLSTM
+    latent_channels: int = 8
+    downsamples: int = 3  # 64x64 frames -> 8x8 latent maps
+
+    def __post_init__(self) -> None:
+        for spec in dataclasses.fields(self):
+            value = getattr(self, spec.name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise GhvaeError(f"model.svg.{spec.name} must be an integer >= 1, got {value!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SVGConfig:
+        check_known_fields(cls, data, "model.svg")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     """A K-module GHVAE (or the SVG'-style baseline, `kind: svg`)."""
 
-    kind: str = "ghvae"  # "ghvae" or "svg"
+    kind: str = "ghvae"  # one of KINDS
     resolution: int = 64
     modules: tuple[ModuleSpec, ...] = ()
     action_dim: int = 4  # 0 = action-free
@@ -42,16 +70,28 @@ class ModelConfig:
     prior_state: bool = False  # the top-down projection also reads the prior's recurrent state (see model)
     output: str = "direct"  # the bottom decoder's frame: "direct", "composite" or "warp" (model.FrameHead)
     groups: int = 8  # GroupNorm groups (batch-size independent, so batch 1 behaves like batch 32)
-    svg: dict[str, Any] = field(default_factory=dict)  # baseline knobs, see ghvae.svg.SVGConfig
+    svg: SVGConfig | None = None  # kind: svg only; None: SVGConfig's defaults
+
+    def __post_init__(self) -> None:
+        # the section as YAML, JSON and older callers give it: a mapping, empty for none
+        if isinstance(self.svg, dict):
+            object.__setattr__(self, "svg", SVGConfig.from_dict(self.svg) if self.svg else None)
+        elif self.svg is not None and not isinstance(self.svg, SVGConfig):
+            raise GhvaeError(f"model.svg must be a mapping, got {self.svg!r}")
 
     @property
     def num_modules(self) -> int:
         return len(self.modules)
 
+    @property
+    def hierarchical(self) -> bool:
+        """A stack of `modules` trainable greedily (GHVAE), or one level trained end to end (SVG')."""
+        return self.kind in HIERARCHICAL_KINDS
+
     def validate(self) -> None:
-        if self.kind not in ("ghvae", "svg"):
-            raise GhvaeError(f"model.kind must be 'ghvae' or 'svg', got {self.kind!r}")
-        if self.kind == "ghvae":
+        if self.kind not in KINDS:
+            raise GhvaeError(f"model.kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.hierarchical:
             if not self.modules:
                 raise GhvaeError("model.modules: a GHVAE needs at least one module (K >= 1)")
             if self.resolution % (2 ** len(self.modules)):
@@ -78,7 +118,9 @@ class ModelConfig:
         return dataclasses.replace(self, modules=self.modules[:num_modules])
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        data = dataclasses.asdict(self)
+        data["svg"] = data["svg"] or {}  # no section is an empty one, as before (job keys hash this mapping)
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
@@ -152,10 +194,11 @@ def load_model_config(
             data["modules"] = modules
         else:
             data[key] = value
-    if num_modules is not None and data.get("kind", "ghvae") == "svg":
+    kind = data.get("kind", "ghvae")
+    if num_modules is not None and kind not in HIERARCHICAL_KINDS:
         if num_modules != 1:
             raise GhvaeError(
-                f"preset {preset!r} is the one-level SVG' baseline; set modules: 1, not {num_modules}"
+                f"preset {preset!r} is a one-level {kind!r} model; set modules: 1, not {num_modules}"
             )
     elif num_modules is not None:
         if num_modules < 1:

@@ -11,8 +11,6 @@ the head, once a module is added above). Actions enter the prior only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
@@ -22,6 +20,7 @@ from ghvae.config import ModelConfig, ModuleSpec
 from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 from ghvae.precision import predicts_in_autocast
+from ghvae.video_model import LossOutput, StepOptions
 
 MASK_BIAS = 3.0  # a FrameHead's mask starts at sigmoid(3) = 0.95: a new model first copies its input
 
@@ -189,24 +188,9 @@ class GHVAEModule(nn.Module):
         self.latent: LatentHead | None = LatentHead(spec, config)
 
 
-@dataclass(frozen=True)
-class StepOptions:
-    """Memory trade-offs of one training step (the profiler weighs them; training may use them)."""
-
-    checkpoint_frozen_decoders: bool = False  # recompute frozen decoders' activations in backward
-    checkpoint_trainable: bool = False  # recompute trainable encoders, decoders and projection in backward
-    frozen_dtype: torch.dtype | None = None  # hold the frozen modules in e.g. bfloat16 (GHVAE.cast_frozen)
-
-
-@dataclass
-class LossOutput:
-    loss: torch.Tensor  # scalar: mean over the batch of sum over horizon steps of (recon + beta KL)
-    recon: torch.Tensor  # scalar: mean per-step reconstruction term
-    kl: torch.Tensor  # scalar: mean per-step KL (nats, summed over latent dims)
-    mse: torch.Tensor  # scalar: mean per-pixel squared error of the reconstructions
-
-
 class GHVAE(nn.Module):
+    """The `VideoModel` of kind "ghvae"."""
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         config.validate()
@@ -223,7 +207,18 @@ class GHVAE(nn.Module):
     def num_modules(self) -> int:
         return len(self.stack)
 
+    def parts(self) -> dict[str, nn.Module]:
+        parts: dict[str, nn.Module] = {f"module_{k}": m for k, m in enumerate(self.stack, start=1)}
+        parts["actions"] = self.actions
+        return parts
+
     # -- training modes -------------------------------------------------------------------------
+    def set_stage(self, greedy: bool) -> tuple[list[nn.Parameter], list[str]]:
+        """Greedy: the top module trains, those below are frozen; else every module (not `actions`)."""
+        if greedy:
+            return self.set_greedy_stage(self.num_modules), [f"module_{self.num_modules}"]
+        return self.set_end_to_end(), [name for name in self.parts() if name != "actions"]
+
     def set_greedy_stage(self, k: int) -> list[nn.Parameter]:
         """Stage k: modules 1..k-1 frozen (no grad, eval mode); returns module k's parameters only."""
         if not 1 <= k <= self.num_modules:

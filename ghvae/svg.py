@@ -8,31 +8,16 @@ and a decoder with skip connections from the last context frame. Width knobs as 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
 from ghvae.actions import ActionNormalization
-from ghvae.config import ModelConfig
+from ghvae.config import ModelConfig, SVGConfig
 from ghvae.distributions import Gaussian, reconstruction_nll
+from ghvae.errors import GhvaeError
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
-from ghvae.model import LossOutput, StepOptions
 from ghvae.precision import predicts_in_autocast
-
-
-@dataclass(frozen=True)
-class SVGConfig:
-    base_channels: int = 32
-    conv_multiplier: int = 1  # M
-    lstm_channels: int = 64
-    lstm_multiplier: int = 1  # K
-    latent_channels: int = 8
-    downsamples: int = 3  # 64x64 frames -> 8x8 latent maps
-
-    @classmethod
-    def from_model(cls, config: ModelConfig) -> SVGConfig:
-        return cls(**config.svg)
+from ghvae.video_model import LossOutput, StepOptions
 
 
 class SVGEncoder(nn.Module):
@@ -79,10 +64,12 @@ class SVGDecoder(nn.Module):
 
 
 class SVGPrime(nn.Module):
+    """The `VideoModel` of kind "svg": one level, trained end to end, so nothing is frozen or dropped."""
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.svg = svg = SVGConfig.from_model(config)
+        self.svg = svg = config.svg or SVGConfig()
         widths = [svg.base_channels * svg.conv_multiplier * 2**i for i in range(svg.downsamples)]
         lstm = svg.lstm_channels * svg.lstm_multiplier
         z, a, h = svg.latent_channels, config.action_dim, widths[-1]
@@ -96,10 +83,22 @@ class SVGPrime(nn.Module):
         self.actions = ActionNormalization(a)
 
     num_modules = 1
+    frozen = 0
 
-    def set_end_to_end(self) -> list[nn.Parameter]:
+    def parts(self) -> dict[str, nn.Module]:
+        return {"model": self}
+
+    def set_stage(self, greedy: bool) -> tuple[list[nn.Parameter], list[str]]:
+        if greedy:
+            raise GhvaeError("greedy stages need a GHVAE model; train the SVG' baseline with mode: e2e")
         self.train()
-        return list(self.parameters())
+        return list(self.parameters()), ["model"]
+
+    def drop_unused(self, cached_levels: int = 0) -> None:
+        """Nothing to drop: one level has no lower latent heads, and no stage caches its encoder's features."""
+
+    def cast_frozen(self, dtype: torch.dtype) -> None:
+        """Nothing to cast: nothing is frozen."""
 
     @staticmethod
     def _gaussian(out: torch.Tensor) -> Gaussian:

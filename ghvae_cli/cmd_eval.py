@@ -325,11 +325,11 @@ def evaluate_video_checkpoint(
     grid_dir: Path,
 ) -> dict[str, Any]:
     """`ghvae eval video` and the `eval-video` job: metrics of a checkpoint over held-out windows."""
-    from ghvae.checkpoint import checkpoint_context, load_predictor
+    from ghvae.checkpoint import checkpoint_context, load_model
     from ghvae.video_eval import evaluate_video
 
     path = resolve_checkpoint(checkpoint)
-    model, manifest = load_predictor(path)
+    model, manifest = load_model(path)
     context = checkpoint_context(manifest, context)
     dataset = open_video_dataset(
         dataset_name,

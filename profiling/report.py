@@ -157,7 +157,7 @@ def _identity(config: ModelConfig, variant: Variant, built: dict[tuple, tuple] |
             tuple(sorted(names[id(p)] for p in params)),
             tuple(sorted(names.values())),
             cached,
-            getattr(model, "frozen", 0),
+            model.frozen,
         )
         if built is None:
             return (*entry, variant.options)
@@ -248,7 +248,7 @@ def build_rows(
     built: dict[tuple, tuple] = {}
     for k, config in configs.items():
         for name in variants:
-            if VARIANTS[name].mode == "greedy" and config.kind != "ghvae":
+            if VARIANTS[name].mode == "greedy" and not config.hierarchical:
                 continue
             key = (k, _identity(config, VARIANTS[name], built))
             alias[(k, name)] = key

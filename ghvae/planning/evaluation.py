@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ghvae.checkpoint import checkpoint_context, load_predictor
+from ghvae.checkpoint import checkpoint_context, load_model
 from ghvae.cores import available_cores
 from ghvae.errors import GhvaeError
 from ghvae.metrics import mean_and_stderr, stderr_of_rate
@@ -77,7 +77,7 @@ class _Worker:
         self.model = None
         self.manifest: dict[str, Any] = {}
         if spec.model not in REFERENCES:
-            self.model, self.manifest = load_predictor(Path(spec.model))
+            self.model, self.manifest = load_model(Path(spec.model))
         self._built: dict[str, tuple[Any, Any]] = {}
 
     def planning_resolution(self, task: Any) -> int:
