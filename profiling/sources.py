@@ -196,7 +196,9 @@ def format_stages(records: list[StageRecord], estimates: list[StepProfile]) -> s
     lines.append("")
     lines.append(
         "process: the stage process's own peak (result.json peak_memory_bytes; on CPU its resident set with "
-        "the interpreter, libraries and data), for scale, not for comparison."
+        "the interpreter, libraries and data), for scale, not for comparison. On CPU stages train with "
+        "glibc's default allocator, whose heap keeps freed activations: their measured growth includes "
+        "that retention (`ghvae memory --mode measure` shows it per configuration as 'retained')."
     )
     if any(r.step_source is None for r in records):
         lines.append(
