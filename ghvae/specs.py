@@ -3,15 +3,18 @@
 `TrainingSpec` holds what a plan's `stages:` and `finetune:` set for a stage; `ghvae.train.StageConfig`
 extends it with where the stage reads and writes, and `orchestrator.plan` builds its stage sections on it.
 So a hand-written stage config with `lr: 0` or `steps: -5` is refused with the same bounds and the same
-kind of message as a plan. No torch here: plans are validated without it.
+kind of message as a plan. `CollectSpec` is a plan's `collect:` section. The `*Job` specs are what each
+other kind of job reads from its job.json (`ghvae_cli.jobs` validates them at the door). No torch here:
+plans are validated without it.
 """
 
 from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from ghvae.data.calibration import default_steps
 from ghvae.errors import GhvaeError
 
 
@@ -42,6 +45,67 @@ class TrainingSpec(Spec):
     options: dict[str, Any] = Field(default_factory=dict)  # ghvae.model.StepOptions fields
     rollout: bool = False  # train on the model's own rollouts (not in a greedy stage reading a feature cache)
     lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine: from lr to lr / 10 over the steps
+
+
+class CollectSpec(Spec):
+    """Episodes to collect in MuJoCo (`ghvae collect`'s options)."""
+
+    env: str = "tabletop-push"
+    episodes: int = Field(100, ge=1)
+    steps: int = Field(20, ge=2)
+    workers: int = Field(1, ge=1)
+    seed: int = 0
+    policy: Literal["explore", "goal"] = "explore"
+    env_kwargs: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _steps_by_policy(cls, data: Any) -> Any:
+        """Without steps, goal episodes get the calibrated length (12), as `ghvae collect` gives them."""
+        if isinstance(data, dict) and "steps" not in data:
+            return {**data, "steps": default_steps(str(data.get("policy", "explore")))}
+        return data
+
+
+class CollectJob(CollectSpec):
+    out: str  # the LeRobot dataset directory (created, or appended to up to `episodes`)
+
+
+class PrepareJob(Spec):
+    data: dict[str, Any]  # see ghvae.sources.open_dataset
+
+
+class CacheJob(Spec):
+    checkpoint: str  # the stage whose encoders 1..levels are frozen next
+    levels: int = Field(ge=1)
+    data: dict[str, Any]
+    dtype: Literal["float16", "bfloat16", "float32"]
+
+
+class VideoEvalJob(Spec):
+    checkpoint: str
+    data: dict[str, Any]
+    samples: int = Field(ge=1)  # best of N
+    windows: int = Field(ge=1)  # held-out windows scored
+    seed: int = 0
+
+
+class PlanEvalJob(Spec):
+    model: str  # a checkpoint directory, or "oracle" / "random"
+    env: str
+    tasks: str  # LeRobot dataset of goal episodes
+    trials: int = Field(ge=1)
+    planner: Literal["shooting", "cem"] = "shooting"
+    sequences: int = Field(140, ge=1)  # action sequences a re-plan (the planner's `samples`)
+    seed: int = 0
+    action_stats: str | None = None  # references: the training data whose action statistics to sample
+    hold: bool = False
+    max_steps: int | None = Field(None, ge=1)  # None: the task set's calibration
+
+
+class ReportJob(Spec):
+    run: str
+    runs_dir: str
 
 
 def format_errors(source: str, error: ValidationError, prefix: str = "") -> str:

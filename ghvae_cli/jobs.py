@@ -1,7 +1,8 @@
 """The one door every job goes through: `ghvae run-job --job JOB.json` (what the scheduler launches).
 
-A job file holds the job's kind, its spec and its work directory. `KINDS` maps each kind to the library
-call it makes; each returns what goes to `result.json` (a training stage writes its own). This module is
+A job file holds the job's kind, its spec and its work directory. `KINDS` maps each kind to its spec
+(`ghvae.specs`, validated here, so a hand-edited job.json with a bad value is refused by name) and the
+library call it makes; each returns what goes to `result.json` (a training stage writes its own). This module is
 the composition root of jobs: the one place that knows both the orchestrator's job files and the
 library's functions. Exit codes (orchestrator.backends): 0 done, 3 cancelled, 4 an input it depends on
 is invalid (the scheduler rebuilds it), 2 a user-facing error, anything else a crash.
@@ -19,6 +20,9 @@ from typing import Any
 from ghvae.errors import GhvaeError
 from ghvae.features import FeatureCache, FeatureCacheError, build_feature_cache, cache_key
 from ghvae.fileio import atomic_write_json
+from ghvae.planning.evaluation import REFERENCES
+from ghvae.planning.planners import PlannerConfig
+from ghvae.specs import CacheJob, CollectJob, PlanEvalJob, PrepareJob, ReportJob, Spec, VideoEvalJob
 from ghvae.train import StageCancelled, StageConfig, train_stage
 from ghvae_cli.cmd_eval import (
     PlanEvaluation,
@@ -39,7 +43,10 @@ def run_job(job_file: Path) -> int:
             raise GhvaeError(f"{job_file}: not a readable job file ({error})") from None
         if kind not in KINDS:
             raise GhvaeError(f"{job_file}: unknown job kind {kind!r} (one of {sorted(KINDS)})")
-        result = KINDS[kind](spec, work)
+        spec_class, call = KINDS[kind]
+        if spec_class is StageConfig:
+            spec = {**spec, "output": str(work)}
+        result = call(spec_class.parse(spec, f"{job_file}: {kind} spec"), work)
         if result is not None:
             atomic_write_json(work / "result.json", result)
 
@@ -62,25 +69,25 @@ def exit_code(body: Callable[[], None]) -> int:
     return 0
 
 
-def train(spec: dict[str, Any], work: Path) -> None:
+def train(config: StageConfig, work: Path) -> None:
     """A training or fine-tuning stage; it writes its own result.json (and checkpoints as it goes)."""
-    train_stage(StageConfig.from_dict({**spec, "output": str(work)}))
+    train_stage(config)
 
 
-def prepare(spec: dict[str, Any], work: Path) -> dict[str, Any]:
+def prepare(spec: PrepareJob, work: Path) -> dict[str, Any]:
     """Open the dataset once: decodes its frames into the memory-mapped frame cache."""
     from ghvae.sources import open_dataset
 
-    dataset = open_dataset(spec["data"], "all")
+    dataset = open_dataset(spec.data, "all")
     return {"fingerprint": dataset.fingerprint, "frames": int(dataset.num_frames), "windows": len(dataset)}
 
 
-def cache(spec: dict[str, Any], work: Path) -> dict[str, Any]:
+def cache(spec: CacheJob, work: Path) -> dict[str, Any]:
     """Features of encoders 1..levels for every frame; an existing cache is reused only if exactly valid."""
     from ghvae.sources import open_dataset
 
-    dataset = open_dataset(spec["data"], "all")
-    checkpoint, levels, dtype = Path(spec["checkpoint"]), spec["levels"], spec["dtype"]
+    dataset = open_dataset(spec.data, "all")
+    checkpoint, levels, dtype = Path(spec.checkpoint), spec.levels, spec.dtype
     key = cache_key(checkpoint, levels, dataset.fingerprint, dtype)
     out = work / "features"
     if out.exists():
@@ -98,23 +105,23 @@ def cache(spec: dict[str, Any], work: Path) -> dict[str, Any]:
     return {"path": str(out), "key": key, "reused": False}
 
 
-def collect(spec: dict[str, Any], work: Path) -> dict[str, Any]:
+def collect(spec: CollectJob, work: Path) -> dict[str, Any]:
     from ghvae.data.collect import collect_dataset, report_dict
 
-    out = Path(spec["out"])
+    out = Path(spec.out)
     info = out / "meta" / "info.json"
-    if info.is_file() and json.loads(info.read_text()).get("total_episodes", 0) >= spec["episodes"]:
+    if info.is_file() and json.loads(info.read_text()).get("total_episodes", 0) >= spec.episodes:
         print(f"{out} already holds the episodes asked for; not collecting again", file=sys.stderr)
         return {"out": str(out), "reused": True}
     report = collect_dataset(
-        env=spec["env"],
+        env=spec.env,
         out=out,
-        episodes=spec["episodes"],
-        steps=spec["steps"],
-        workers=spec["workers"],
-        seed=spec["seed"],
-        policy=spec["policy"],
-        env_kwargs=spec.get("env_kwargs") or None,
+        episodes=spec.episodes,
+        steps=spec.steps,
+        workers=spec.workers,
+        seed=spec.seed,
+        policy=spec.policy,
+        env_kwargs=spec.env_kwargs or None,
     )
     return {
         "out": str(out),
@@ -130,67 +137,63 @@ def dataset_name(data: dict[str, Any]) -> str:
     return str(data["source"])
 
 
-def eval_video(spec: dict[str, Any], work: Path) -> dict[str, Any]:
-    data = spec["data"]
+def eval_video(spec: VideoEvalJob, work: Path) -> dict[str, Any]:
+    data = spec.data
     result = evaluate_video_checkpoint(
-        spec["checkpoint"],
+        spec.checkpoint,
         dataset_name(data),
-        samples=spec["samples"],
-        windows=spec["windows"],
+        samples=spec.samples,
+        windows=spec.windows,
         horizon=data["horizon"],
         context=data["context"],
         image_key=data.get("image_key") or None,
-        seed=spec["seed"],
+        seed=spec.seed,
         grid_dir=work,
     )
     print(video_summary(result))
     return result
 
 
-def plan_evaluation(spec: dict[str, Any], work: Path) -> PlanEvaluation:
+def plan_evaluation(spec: PlanEvalJob, work: Path) -> PlanEvaluation:
     """An `eval-plan` job's spec as the evaluation it asks for (a reference samples from the training
     data's action distribution when the plan names it; a checkpoint uses its own)."""
-    from ghvae.planning.planners import PlannerConfig
-
-    planner = {"kind": spec["planner"], "samples": spec["sequences"]} | (
-        {"hold": True} if spec.get("hold") else {}
-    )
-    reference = spec["model"] in ("oracle", "random")
+    planner = {"kind": spec.planner, "samples": spec.sequences} | ({"hold": True} if spec.hold else {})
+    reference = spec.model in REFERENCES
     return PlanEvaluation(
-        tasks=spec["tasks"],
+        tasks=spec.tasks,
         planner=PlannerConfig.from_dict(planner),
-        checkpoint=None if reference else spec["model"],
-        model=spec["model"] if reference else None,
-        env=spec["env"],
-        trials=spec["trials"],
-        seed=spec["seed"],
-        max_steps=spec.get("max_steps"),
-        action_stats=spec.get("action_stats") if reference else None,
+        checkpoint=None if reference else spec.model,
+        model=spec.model if reference else None,
+        env=spec.env,
+        trials=spec.trials,
+        seed=spec.seed,
+        max_steps=spec.max_steps,
+        action_stats=spec.action_stats if reference else None,
         record=work / "record",
     )
 
 
-def eval_plan(spec: dict[str, Any], work: Path) -> dict[str, Any]:
+def eval_plan(spec: PlanEvalJob, work: Path) -> dict[str, Any]:
     result, settings = evaluate_plan(plan_evaluation(spec, work))
     print(f"{plan_summary(result)}\n{settings.summary()}")
     return result
 
 
-def report(spec: dict[str, Any], work: Path) -> dict[str, Any]:
+def report(spec: ReportJob, work: Path) -> dict[str, Any]:
     from ghvae_cli.cmd_report import build_report
 
-    path = build_report(spec["run"], Path(spec["runs_dir"]))
+    path = build_report(spec.run, Path(spec.runs_dir))
     print(f"report: {path}")
     return {"report": str(path)}
 
 
-KINDS: dict[str, Callable[[dict[str, Any], Path], dict[str, Any] | None]] = {
-    "collect": collect,
-    "prepare": prepare,
-    "train": train,
-    "finetune": train,
-    "cache": cache,
-    "eval-video": eval_video,
-    "eval-plan": eval_plan,
-    "report": report,
+KINDS: dict[str, tuple[type[Spec], Callable[[Any, Path], dict[str, Any] | None]]] = {
+    "collect": (CollectJob, collect),
+    "prepare": (PrepareJob, prepare),
+    "train": (StageConfig, train),
+    "finetune": (StageConfig, train),
+    "cache": (CacheJob, cache),
+    "eval-video": (VideoEvalJob, eval_video),
+    "eval-plan": (PlanEvalJob, eval_plan),
+    "report": (ReportJob, report),
 }

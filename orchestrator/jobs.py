@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from ghvae.config import ModelConfig
-from orchestrator.plan import CollectSpec, EvalSpec, Plan, model_config
+from ghvae.specs import CollectSpec
+from orchestrator.plan import EvalSpec, Plan, model_config
 
 
 @dataclass

@@ -16,9 +16,8 @@ import yaml
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from ghvae.config import load_model_config
-from ghvae.data.calibration import default_steps
 from ghvae.errors import GhvaeError
-from ghvae.specs import Spec, TrainingSpec, format_errors
+from ghvae.specs import CollectSpec, Spec, TrainingSpec, format_errors
 
 
 class PlanError(GhvaeError):
@@ -47,24 +46,6 @@ def load_yaml_unique(text: str) -> Any:
 
 # A run name becomes a directory name under the runs directory: no separators, no "..", no hidden files.
 RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
-
-
-class CollectSpec(Spec):
-    env: str = "tabletop-push"
-    episodes: int = Field(100, ge=1)
-    steps: int = Field(20, ge=2)
-    workers: int = Field(1, ge=1)
-    seed: int = 0
-    policy: Literal["explore", "goal"] = "explore"
-    env_kwargs: dict[str, Any] = Field(default_factory=dict)
-
-    @model_validator(mode="before")
-    @classmethod
-    def _steps_by_policy(cls, data: Any) -> Any:
-        """Without steps, goal episodes get the calibrated length (12), as `ghvae collect` gives them."""
-        if isinstance(data, dict) and "steps" not in data:
-            return {**data, "steps": default_steps(str(data.get("policy", "explore")))}
-        return data
 
 
 class SyntheticSpec(Spec):

@@ -194,6 +194,7 @@ def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_f
 ) -> None:
     from ghvae.config import load_model_config
     from ghvae.train import StageConfig, train_stage
+    from ghvae.specs import CacheJob
     from ghvae_cli.jobs import cache
 
     data = {
@@ -207,7 +208,7 @@ def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_f
     model = load_model_config("tiny", num_modules=1).to_dict()
     first = train_stage(StageConfig(output=str(tmp_path / "s1"), model=model, data=data, steps=2))
     dataset = SyntheticShapes(**{k: v for k, v in data.items() if k != "kind"}, split="all")
-    spec = {"checkpoint": first["model"], "levels": 1, "data": data, "dtype": "float16"}
+    spec = CacheJob(checkpoint=first["model"], levels=1, data=data, dtype="float16")
     made = cache(spec, tmp_path / "job")
     assert made["reused"] is False and cache(spec, tmp_path / "job")["reused"] is True
     features = FeatureCache.open(Path(made["path"]), 1)
@@ -506,6 +507,7 @@ def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
 
 
 def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp_path: Path) -> None:
+    from ghvae.specs import PlanEvalJob
     from ghvae_cli.jobs import plan_evaluation
     from orchestrator.jobs import expand
 
@@ -522,11 +524,12 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
             write_plan(tmp_path, f"hold{hold}", evaluations=[{**evaluation, "hold": hold}])
         )
         job = next(j for j in expand(plan) if j.id == "eval-plan-1-oracle")
-        keys[hold], requests[hold] = job.key, plan_evaluation(job.spec, tmp_path)
+        keys[hold], requests[hold] = job.key, plan_evaluation(PlanEvalJob(**job.spec), tmp_path)
     assert requests[True].planner.hold and not requests[False].planner.hold and keys[True] != keys[False]
 
 
 def test_a_plan_evaluation_without_max_steps_leaves_the_trial_length_to_the_task_set(tmp_path: Path) -> None:
+    from ghvae.specs import PlanEvalJob
     from ghvae_cli.jobs import plan_evaluation
     from orchestrator.jobs import expand
 
@@ -541,7 +544,8 @@ def test_a_plan_evaluation_without_max_steps_leaves_the_trial_length_to_the_task
         _, [(_, plan)] = load_plan(path)
         jobs = {j.id: j for j in expand(plan)}
         assert jobs["tasks-1"].spec["steps"] == 12  # goal episodes default to the calibrated length
-        requests[max_steps] = plan_evaluation(jobs["eval-plan-1-checkpoint"].spec, tmp_path)
+        spec = {**jobs["eval-plan-1-checkpoint"].spec, "model": str(tmp_path / "model")}  # as resolved
+        requests[max_steps] = plan_evaluation(PlanEvalJob(**spec), tmp_path)
     assert requests[None].max_steps is None  # `eval plan` takes the task set's calibration (20)
     assert requests[50].max_steps == 50
 
@@ -774,3 +778,26 @@ def test_a_hand_written_stage_config_is_refused_as_a_plan_would_be(
     assert main(["train-stage", "--config", str(config)]) == 2
     assert f"stage config: {message}" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+@pytest.mark.parametrize(
+    ("kind", "spec", "message"),
+    [
+        ("eval-plan", {"model": "oracle", "env": "tabletop-push", "tasks": "t", "trials": 0}, "trials: Input"),
+        ("cache", {"checkpoint": "c", "levels": 1, "data": {}, "dtype": "int8"}, "dtype: Input should be"),
+        ("collect", {"out": "o", "episodes": 5, "policy": "wander"}, "policy: Input should be"),
+        ("report", {"run": "r"}, "runs_dir: Field required"),
+        ("train", {"model": {}, "data": {}, "lr": 0}, "lr: Input should be greater than 0"),
+        ("evaluate", {}, "unknown job kind 'evaluate'"),
+    ],
+)
+def test_every_job_kind_validates_its_spec_at_the_door(
+    tmp_path: Path, kind: str, spec: dict, message: str, capsys: pytest.CaptureFixture
+) -> None:
+    from ghvae_cli.main import main
+
+    job = tmp_path / "job.json"
+    job.write_text(json.dumps({"kind": kind, "spec": spec, "work_dir": str(tmp_path / "work")}))
+    assert main(["run-job", "--job", str(job)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "work" / "result.json").exists()
