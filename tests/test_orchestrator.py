@@ -783,7 +783,11 @@ def test_a_hand_written_stage_config_is_refused_as_a_plan_would_be(
 @pytest.mark.parametrize(
     ("kind", "spec", "message"),
     [
-        ("eval-plan", {"model": "oracle", "env": "tabletop-push", "tasks": "t", "trials": 0}, "trials: Input"),
+        (
+            "eval-plan",
+            {"model": "oracle", "env": "tabletop-push", "tasks": "t", "trials": 0},
+            "trials: Input",
+        ),
         ("cache", {"checkpoint": "c", "levels": 1, "data": {}, "dtype": "int8"}, "dtype: Input should be"),
         ("collect", {"out": "o", "episodes": 5, "policy": "wander"}, "policy: Input should be"),
         ("report", {"run": "r"}, "runs_dir: Field required"),

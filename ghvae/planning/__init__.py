@@ -16,7 +16,7 @@ from ghvae.planning.models import (
     RandomController,
     SimulatorOracle,
 )
-from ghvae.planning.planners import CEM, Plan, PlannerConfig, RandomShooting, l1_cost, make_planner
+from ghvae.planning.planners import CEM, ActionPlan, PlannerConfig, RandomShooting, l1_cost, make_planner
 from ghvae.planning.trial import TrialResult, run_trial
 
 __all__ = [
@@ -25,7 +25,7 @@ __all__ = [
     "CheckpointPredictor",
     "ForesightController",
     "History",
-    "Plan",
+    "ActionPlan",
     "PlannerConfig",
     "RandomController",
     "RandomShooting",

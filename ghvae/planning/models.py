@@ -1,6 +1,6 @@
 """What plans: a video-prediction checkpoint, the simulator oracle, or random actions, behind one call.
 
-Each is a controller: `act(history, goal, rng) -> Plan`. The checkpoint and the oracle are predictors
+Each is a controller: `act(history, goal, rng) -> ActionPlan`. The checkpoint and the oracle are predictors
 driven by the same planner (only their `rollout` differs); random actions skip prediction altogether
 and play a fresh sampled sequence of the planner's horizon, as the floor of the benchmark.
 """
@@ -17,7 +17,7 @@ import torch
 
 from ghvae.errors import GhvaeError
 from ghvae.planning.actions import ActionDistribution
-from ghvae.planning.planners import Plan, PlannerConfig, make_planner
+from ghvae.planning.planners import ActionPlan, PlannerConfig, make_planner
 from ghvae.video_model import VideoModel
 
 
@@ -64,7 +64,7 @@ class Controller(Protocol):
 
     def act(
         self, history: History, goal: torch.Tensor, rng: np.random.Generator, max_length: int | None = None
-    ) -> Plan: ...
+    ) -> ActionPlan: ...
 
     def close(self) -> None: ...
 
@@ -145,7 +145,7 @@ class ForesightController:
 
     def act(
         self, history: History, goal: torch.Tensor, rng: np.random.Generator, max_length: int | None = None
-    ) -> Plan:
+    ) -> ActionPlan:
         rollout = lambda actions: self.predictor.rollout(history, actions, rng)  # noqa: E731
         last = history.actions[-1] if history.actions else None
         return self.planner.plan(rollout, goal, rng, max_length, last)
@@ -165,10 +165,10 @@ class RandomController:
 
     def act(
         self, history: History, goal: torch.Tensor, rng: np.random.Generator, max_length: int | None = None
-    ) -> Plan:
+    ) -> ActionPlan:
         del history, goal
         steps = self.horizon if max_length is None else max(1, min(self.horizon, max_length))
-        return Plan(self.distribution.sample(rng, (steps,)), None, float("nan"), 0, 0, steps)
+        return ActionPlan(self.distribution.sample(rng, (steps,)), None, float("nan"), 0, 0, steps)
 
     def close(self) -> None:
         pass
@@ -180,7 +180,7 @@ def timed_act(
     goal: torch.Tensor,
     rng: np.random.Generator,
     max_length: int | None = None,
-) -> tuple[Plan, float]:
+) -> tuple[ActionPlan, float]:
     start = time.perf_counter()
     plan = controller.act(history, goal, rng, max_length)
     return plan, time.perf_counter() - start

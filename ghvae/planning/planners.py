@@ -59,7 +59,7 @@ class PlannerConfig:
 
 
 @dataclass
-class Plan:
+class ActionPlan:
     """The chosen prefix (b*, T*): actions [T*, A], the whole predicted rollout of b* [T, 3, H, W]."""
 
     actions: np.ndarray
@@ -121,7 +121,7 @@ class CEM:
         rng: np.random.Generator,
         max_length: int | None = None,
         last: np.ndarray | None = None,
-    ) -> Plan:
+    ) -> ActionPlan:
         """One re-plan: `rounds()` sampling rounds of one `rollout` call each; `last` is the action
         executed last (what holding still keeps the gripper at)."""
         c, d = self.config, self.distribution
@@ -130,7 +130,7 @@ class CEM:
         std = np.broadcast_to(d.std, (horizon, d.dim)).copy()
         p = np.full(horizon, d.gripper_p)
         floor = c.min_std * (d.high - d.low)
-        best: Plan | None = None
+        best: ActionPlan | None = None
         for round_ in range(rounds):
             actions = d.sample(rng, (c.samples, horizon), mean=mean, std=std, gripper_p=p)
             actions = _with_hold(actions, c, d, last)
@@ -138,7 +138,7 @@ class CEM:
             costs = l1_cost(frames, goal)
             b, t, cost = _best_prefix(costs)
             if best is None or cost < best.cost:
-                best = Plan(actions[b, :t].copy(), frames[b].detach().cpu(), cost, 0, b, t)
+                best = ActionPlan(actions[b, :t].copy(), frames[b].detach().cpu(), cost, 0, b, t)
             if round_ == rounds - 1:
                 break
             order = torch.argsort(costs.min(dim=1).values).numpy()
