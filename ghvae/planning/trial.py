@@ -80,6 +80,38 @@ def _to_uint8(frame: torch.Tensor) -> np.ndarray:
     return (frame.clamp(0, 1).permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
 
 
+def _goal_image(task: Any, env: Any, goal_source: str, resolution: int) -> torch.Tensor:
+    """The goal as the planner sees it: the stored last frame, or that frame rendered from its state."""
+    if goal_source != "render":
+        return image_to_tensor(task.goal_image, resolution)
+    goal_state = np.asarray(getattr(task, "goal_state", np.zeros(0)), dtype=np.float64)
+    if goal_state.size == 0:
+        raise GhvaeError(
+            f"task of episode {task.episode_index} has no goal physics state to render the goal from; "
+            "use the stored goal image (--goal stored)"
+        )
+    env.set_physics_state(goal_state)
+    return image_to_tensor(env.render_frame(), resolution)
+
+
+def _keep_frame(
+    frames: TrialFrames,
+    env: Any,
+    image: np.ndarray,
+    action: np.ndarray,
+    predicted: np.ndarray | None,
+    env_success: bool | None,
+) -> None:
+    """One executed step for the recording: frame, action, the plan's prediction of it, and state."""
+    frames.executed.append(image)
+    frames.actions.append(np.asarray(action, np.float32))
+    frames.predicted.append(predicted)
+    frames.states.append(env.get_physics_state())
+    frames.ee_states.append(_ee(env))
+    frames.positions.append(env.object_positions())
+    frames.env_success.append(env_success)
+
+
 def run_trial(
     task: Any,
     controller: Any,
@@ -105,17 +137,7 @@ def run_trial(
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task.episode_index)]))
     env.reset(seed=int(seed))
     resolution = int(env.height)
-    if goal_source == "render":
-        goal_state = np.asarray(getattr(task, "goal_state", np.zeros(0)), dtype=np.float64)
-        if goal_state.size == 0:
-            raise GhvaeError(
-                f"task of episode {task.episode_index} has no goal physics state to render the goal from; "
-                "use the stored goal image (--goal stored)"
-            )
-        env.set_physics_state(goal_state)
-        goal = image_to_tensor(env.render_frame(), resolution)
-    else:
-        goal = image_to_tensor(task.goal_image, resolution)
+    goal = _goal_image(task, env, goal_source, resolution)
     env.set_physics_state(np.asarray(task.start_state, dtype=np.float64))
     moved = list(task.moved_objects)
     if not moved:
@@ -151,13 +173,8 @@ def run_trial(
             history.actions.append(np.asarray(action, np.float32))
             steps += 1
             if frames is not None:
-                frames.executed.append(image)
-                frames.actions.append(np.asarray(action, np.float32))
-                frames.predicted.append(None if plan.predicted is None else _to_uint8(plan.predicted[t]))
-                frames.states.append(env.get_physics_state())
-                frames.ee_states.append(_ee(env))
-                frames.positions.append(env.object_positions())
-                frames.env_success.append(env_success)
+                predicted = None if plan.predicted is None else _to_uint8(plan.predicted[t])
+                _keep_frame(frames, env, image, action, predicted, env_success)
         history.physics_state = env.get_physics_state()
 
     final = planar_distances(env.object_positions(), goals, moved)
