@@ -193,8 +193,8 @@ def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_f
     tmp_path: Path,
 ) -> None:
     from ghvae.config import load_model_config
-    from ghvae.train import StageConfig, train_stage
     from ghvae.specs import CacheJob
+    from ghvae.train import StageConfig, train_stage
     from ghvae_cli.jobs import cache
 
     data = {
