@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -293,15 +294,25 @@ def open_video_dataset(
 
 def video_command(args: argparse.Namespace) -> int:
     grid_dir = args.grid_dir or (args.out.parent if args.out else Path("."))
+
+    def open_windows(resolution: int, context: int) -> Any:
+        return open_video_dataset(
+            args.dataset,
+            resolution=resolution,
+            context=context,
+            horizon=args.horizon,
+            split=args.split,
+            image_key=args.image_key,
+        )
+
     result = evaluate_video_checkpoint(
         args.checkpoint,
-        args.dataset,
+        open_windows,
+        label=args.dataset,
+        split=args.split,
         samples=args.samples,
         windows=args.windows,
-        horizon=args.horizon,
         context=args.context,
-        split=args.split,
-        image_key=args.image_key,
         batch_size=args.batch_size,
         seed=args.seed,
         grid_dir=Path(grid_dir),
@@ -312,33 +323,26 @@ def video_command(args: argparse.Namespace) -> int:
 
 def evaluate_video_checkpoint(
     checkpoint: str,
-    dataset_name: str,
+    open_windows: Callable[[int, int], Any],
     *,
+    label: str,
+    split: str,
     samples: int,
     windows: int,
-    horizon: int,
     context: int | None,
-    split: str = "val",
-    image_key: str | None = None,
     batch_size: int = 8,
     seed: int = 0,
     grid_dir: Path,
 ) -> dict[str, Any]:
-    """`ghvae eval video` and the `eval-video` job: metrics of a checkpoint over held-out windows."""
+    """`ghvae eval video` and the `eval-video` job: metrics of a checkpoint over held-out windows, which
+    `open_windows(resolution, context)` opens for the checkpoint's resolution and context."""
     from ghvae.checkpoint import checkpoint_context, load_model
     from ghvae.video_eval import evaluate_video
 
     path = resolve_checkpoint(checkpoint)
     model, manifest = load_model(path)
     context = checkpoint_context(manifest, context)
-    dataset = open_video_dataset(
-        dataset_name,
-        resolution=int(model.config.resolution),
-        context=context,
-        horizon=horizon,
-        split=split,
-        image_key=image_key,
-    )
+    dataset = open_windows(int(model.config.resolution), context)
     stem = f"video-{path.parent.name}-{path.name}" if path.name == "model" else f"video-{path.name}"
     result = evaluate_video(
         model,
@@ -351,7 +355,7 @@ def evaluate_video_checkpoint(
         grid_path=grid_dir / f"{stem}.png",
         gif_path=grid_dir / f"{stem}.gif",
     )
-    result.update({"model": str(path), "dataset": dataset_name, "split": split, "source": checkpoint})
+    result.update({"model": str(path), "dataset": label, "split": split, "source": checkpoint})
     return result
 
 

@@ -129,24 +129,19 @@ def collect(spec: CollectJob, work: Path) -> dict[str, Any]:
     }
 
 
-def dataset_name(data: dict[str, Any]) -> str:
-    """A stage's data spec as `ghvae eval video --dataset` names it."""
-    if data["kind"] == "synthetic":
-        fields = {k: data[k] for k in ("episodes", "episode_length", "seed") if k in data}
-        return "synthetic:" + ",".join(f"{k}={v}" for k, v in fields.items())
-    return str(data["source"])
-
-
 def eval_video(spec: VideoEvalJob, work: Path) -> dict[str, Any]:
-    data = spec.data
+    """Held-out windows of the training data, opened from its spec exactly as the stages opened it (the
+    same split seed, stride, keys and validation share), so no training window is scored."""
+    from ghvae.sources import open_dataset
+
     result = evaluate_video_checkpoint(
         spec.checkpoint,
-        dataset_name(data),
+        lambda resolution, context: open_dataset(spec.data, "val"),
+        label=str(spec.data.get("source", spec.data.get("kind"))),
+        split="val",
         samples=spec.samples,
         windows=spec.windows,
-        horizon=data["horizon"],
-        context=data["context"],
-        image_key=data.get("image_key") or None,
+        context=spec.data["context"],
         seed=spec.seed,
         grid_dir=work,
     )
