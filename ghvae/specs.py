@@ -100,6 +100,7 @@ class PlanEvalJob(Spec):
     seed: int = 0
     action_stats: str | None = None  # references: the training data whose action statistics to sample
     hold: bool = False
+    min_prefix: int = Field(1, ge=1)  # shortest prefix a re-plan executes (1: the paper's argmin)
     max_steps: int | None = Field(None, ge=1)  # None: the task set's calibration
 
 

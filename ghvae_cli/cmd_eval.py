@@ -42,6 +42,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="one sequence per round holds still (zero actions), so the planner can stay once nothing "
         "sampled is predicted to do better (not in the paper)",
     )
+    plan.add_argument(
+        "--min-prefix",
+        type=int,
+        help="shortest prefix a re-plan executes (default 1: the paper's best prefix of any length)",
+    )
     plan.add_argument("--iterations", type=int, help="CEM rounds per re-plan (default 3)")
     plan.add_argument("--elites", type=int, help="CEM elites (default 14)")
     plan.add_argument(
@@ -131,7 +136,7 @@ def planner_config_from_args(args: argparse.Namespace) -> Any:
     for flag, name in (("planner", "kind"), ("samples", "samples"), ("horizon", "horizon")):
         if getattr(args, flag) is not None:
             fields[name] = getattr(args, flag)
-    for name in ("iterations", "elites"):
+    for name in ("iterations", "elites", "min_prefix"):
         if getattr(args, name) is not None:
             fields[name] = getattr(args, name)
     if args.hold:

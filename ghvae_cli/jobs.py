@@ -152,7 +152,12 @@ def eval_video(spec: VideoEvalJob, work: Path) -> dict[str, Any]:
 def plan_evaluation(spec: PlanEvalJob, work: Path) -> PlanEvaluation:
     """An `eval-plan` job's spec as the evaluation it asks for (a reference samples from the training
     data's action distribution when the plan names it; a checkpoint uses its own)."""
-    planner = {"kind": spec.planner, "samples": spec.sequences} | ({"hold": True} if spec.hold else {})
+    planner = {
+        "kind": spec.planner,
+        "samples": spec.sequences,
+        "min_prefix": spec.min_prefix,
+        "hold": spec.hold,
+    }
     reference = spec.model in REFERENCES
     return PlanEvaluation(
         tasks=spec.tasks,

@@ -1,10 +1,12 @@
-# A model that plans (docs/evaluation.md, "A plan that plans"): about an hour on 2 CPU cores, end to end
-# through the orchestrator. 300 exploration episodes; greedy stages K = 1, 2 trained longer than the demo's
-# (K = 2: a re-plan costs less than at K = 3, and K = 3 scored within noise of K = 2 in the demo's tests);
-# end-to-end fine-tuning on the model's own rollouts; then visual-foresight planning on the 59 reference
-# tasks of docs/evaluation.md (two draws of goal episodes: 20 of seed 1000, 40 of seed 2000), beside the
-# simulator oracle and random actions on the same tasks, with the paper's random shooting (140 x 10, 20
-# steps).
+# A model that plans (docs/evaluation.md, "A plan that plans"): under an hour on 2 CPU cores, end to end
+# through the orchestrator. The demo's recipe on 2.5x the exploration data (300 episodes) with a longer
+# stage 1 (every later stage decodes through its frozen pixel decoder; in the demo, a longer stage 2 or
+# fine-tuning gained < 0.1 dB: docs/demo.md); greedy K = 1, 2 (a re-plan at K = 2 costs less than at
+# K = 3, which scored within noise of K = 2 in the demo's tests); end-to-end fine-tuning on the model's
+# own rollouts; then visual-foresight planning on the 59 reference tasks of docs/evaluation.md (two draws
+# of goal episodes: 20 of seed 1000, 40 of seed 2000), beside the simulator oracle and random actions on
+# the same tasks, with the paper's random shooting (140 x 10, 20 steps), executing at least 3 actions a
+# plan (min_prefix; the paper: 1).
 name: tabletop
 seed: 0
 dataset:
@@ -17,16 +19,16 @@ model:
   preset: demo
   modules: 2
 stages:
-  steps: 600
+  steps: 300
   batch_size: 4
   lr: 0.001
-  checkpoint_every: 200
+  checkpoint_every: 100
   log_every: 20
   feature_cache: true
   cache_dtype: float16
-  per_module: {1: {steps: 1500}}
+  per_module: {1: {steps: 1200}}
 finetune:
-  steps: 400
+  steps: 200
   batch_size: 4
   lr: 0.0003
   lr_schedule: cosine
@@ -39,6 +41,7 @@ evaluations:
     collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
     trials: 20
     max_steps: 20
+    min_prefix: 3
     references: [oracle, random]
   - kind: plan
     env: tabletop-push
@@ -46,9 +49,10 @@ evaluations:
     collect_tasks: {env: tabletop-push, episodes: 40, steps: 12, seed: 2000, policy: goal}
     trials: 39
     max_steps: 20
+    min_prefix: 3
     references: [oracle, random]
 resources:
   backend: local
-  cpus_per_job: 1
+  cpus_per_job: 2        # as the demo: the stages and the model's planning are the critical path
   max_parallel: 2
   retries: 1

@@ -185,6 +185,7 @@ def _plan_jobs(i: int, evaluation: EvalSpec, data: dict[str, Any], final: str, j
             "seed": evaluation.seed,
             "action_stats": data.get("source"),
             **({"hold": True} if evaluation.hold else {}),  # absent when off: older runs' keys hold
+            **({"min_prefix": evaluation.min_prefix} if evaluation.min_prefix != 1 else {}),
             # absent when not set: `eval plan` takes the task set's calibration
             **({"max_steps": evaluation.max_steps} if evaluation.max_steps is not None else {}),
         }

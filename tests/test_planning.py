@@ -171,6 +171,35 @@ def test_random_shooting_executes_the_argmin_prefix_over_sequences_and_lengths()
     assert 0.5 + 0.05 * plan.actions[:, 0].sum() == pytest.approx(0.62, abs=0.01)
 
 
+@pytest.mark.parametrize("min_prefix", [3, 7])
+def test_min_prefix_executes_the_best_prefix_among_the_longer_ones(min_prefix: int) -> None:
+    calls = []
+
+    def rollout(actions: np.ndarray) -> torch.Tensor:
+        calls.append(actions.copy())
+        return brightness_rollout(actions)
+
+    goal = torch.full((3, 4, 4), 0.53)  # one step's reach: unconstrained, the best prefix is short
+    dist = uniform_distribution(*BOUNDS)
+    free = RandomShooting(PlannerConfig(), dist).plan(brightness_rollout, goal, np.random.default_rng(0))
+    assert free.best_length < min_prefix
+    plan = RandomShooting(PlannerConfig(min_prefix=min_prefix), dist).plan(
+        rollout, goal, np.random.default_rng(0)
+    )
+    costs = l1_cost(brightness_rollout(calls[0]), goal).numpy()[:, min_prefix - 1 :]
+    b, t = np.unravel_index(np.argmin(costs), costs.shape)
+    assert (plan.best_index, plan.best_length) == (b, min_prefix + t)
+    assert plan.cost == pytest.approx(costs.min())
+    np.testing.assert_array_equal(plan.actions, calls[0][b, : min_prefix + t])
+    # fewer steps left in the trial than the floor: the whole remaining horizon is executed
+    short = RandomShooting(PlannerConfig(min_prefix=min_prefix), dist).plan(
+        brightness_rollout, goal, np.random.default_rng(0), max_length=2
+    )
+    assert short.best_length == 2
+    with pytest.raises(GhvaeError, match="min_prefix"):
+        PlannerConfig(min_prefix=0).validate()
+
+
 @pytest.mark.parametrize("kind", ["shooting", "cem"])
 def test_with_hold_the_planner_stays_put_once_nothing_sampled_does_better(kind: str) -> None:
     goal = torch.full((3, 4, 4), 0.5)  # the present frame (brightness 0.5) already is the goal

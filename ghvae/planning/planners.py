@@ -36,11 +36,15 @@ class PlannerConfig:
     # Not in the paper: make one of the sequences "hold still" (zero actions), so that once no sampled
     # sequence is predicted to beat staying put, the planner stays instead of disturbing the scene.
     hold: bool = False
+    # Not in the paper: the shortest prefix a re-plan may execute (1: the paper's argmin over every
+    # length T'). A model whose later frames blur scores its first frame best and re-plans after almost
+    # every action; a floor of a few actions divides the re-plans (docs/evaluation.md).
+    min_prefix: int = 1
 
     def validate(self) -> PlannerConfig:
         if self.kind not in PLANNERS:
             raise GhvaeError(f"planner must be one of {PLANNERS}, got {self.kind!r}")
-        for name in ("samples", "horizon", "iterations", "elites"):
+        for name in ("samples", "horizon", "iterations", "elites", "min_prefix"):
             if getattr(self, name) < 1:
                 raise GhvaeError(f"planner.{name} must be at least 1, got {getattr(self, name)}")
         if self.kind == "cem" and self.elites > self.samples:
@@ -80,11 +84,18 @@ def l1_cost(frames: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     return (frames.float() - goal.float()).abs().mean(dim=(-3, -2, -1))
 
 
-def _best_prefix(costs: torch.Tensor) -> tuple[int, int, float]:
-    """(b*, T*) = argmin over sequences b and lengths T' of cost[b, T'-1]; T* counted from 1."""
-    flat = int(torch.argmin(costs).item())
-    b, t = divmod(flat, costs.shape[1])
-    return b, t + 1, float(costs[b, t])
+def _executable(costs: torch.Tensor, min_prefix: int) -> tuple[torch.Tensor, int]:
+    """The costs of the prefixes a re-plan may execute (lengths >= min_prefix; the whole horizon when it
+    is shorter) and the number of lengths left out before them."""
+    skipped = min(min_prefix, costs.shape[1]) - 1
+    return costs[:, skipped:], skipped
+
+
+def _best_prefix(costs: torch.Tensor, min_prefix: int = 1) -> tuple[int, int, float]:
+    """(b*, T*) = argmin over sequences b and lengths T' >= min_prefix of cost[b, T'-1]; T* from 1."""
+    allowed, skipped = _executable(costs, min_prefix)
+    b, t = divmod(int(torch.argmin(allowed).item()), allowed.shape[1])
+    return b, skipped + t + 1, float(allowed[b, t])
 
 
 def _horizon(config: PlannerConfig, max_length: int | None) -> int:
@@ -136,12 +147,12 @@ class CEM:
             actions = _with_hold(actions, c, d, last)
             frames = rollout(actions)
             costs = l1_cost(frames, goal)
-            b, t, cost = _best_prefix(costs)
+            b, t, cost = _best_prefix(costs, c.min_prefix)
             if best is None or cost < best.cost:
                 best = ActionPlan(actions[b, :t].copy(), frames[b].detach().cpu(), cost, 0, b, t)
             if round_ == rounds - 1:
                 break
-            order = torch.argsort(costs.min(dim=1).values).numpy()
+            order = torch.argsort(_executable(costs, c.min_prefix)[0].min(dim=1).values).numpy()
             elites = actions[order[: c.elites]].astype(np.float64)
             mean = c.momentum * mean + (1 - c.momentum) * elites.mean(0)
             std = np.maximum(c.momentum * std + (1 - c.momentum) * elites.std(0), floor)
