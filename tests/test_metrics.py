@@ -224,6 +224,27 @@ def test_eval_video_command_writes_the_result_json(tiny_checkpoint: Path, tmp_pa
     assert "neither a checkpoint" in capsys.readouterr().err
 
 
+def test_an_eval_video_job_scores_the_validation_split_its_stages_trained_beside(
+    tiny_checkpoint: Path, tmp_path: Path
+) -> None:
+    """The job opens its windows from the stage's own data spec: a non-default validation share and split
+    seed give that split's windows, not those of the defaults (which would hold training windows)."""
+    from ghvae.synthetic import SyntheticShapes
+    from ghvae_cli.main import main
+
+    data = {"kind": "synthetic", "episodes": 8, "episode_length": 8, "resolution": 32, "context": 2,
+            "horizon": 4, "seed": 3, "val_fraction": 0.5}  # fmt: skip
+    job = tmp_path / "job.json"
+    spec = {"checkpoint": str(tiny_checkpoint), "data": data, "samples": 1, "windows": 10_000}
+    job.write_text(json.dumps({"kind": "eval-video", "spec": spec, "work_dir": str(tmp_path / "work")}))
+    assert main(["run-job", "--job", str(job)]) == 0
+    result = json.loads((tmp_path / "work" / "result.json").read_text())
+    fields = {k: v for k, v in data.items() if k != "kind"}
+    expected = len(SyntheticShapes(split="val", **fields))
+    assert result["windows"] == expected
+    assert expected != len(SyntheticShapes(split="val", **{**fields, "val_fraction": 0.1}))
+
+
 def test_simulator_truth_replays_windows_and_the_stored_video_is_near_lossless(tmp_path: Path) -> None:
     from ghvae.build import build_model
     from ghvae.config import load_model_config
