@@ -227,22 +227,32 @@ def planning_section(jobs: list[dict[str, Any]], run_dir: Path) -> list[str]:
     lines = [
         "## Planning",
         "",
-        "Visual-foresight planning (random shooting, the paper's appendix B.2) on the tasks; "
-        "success: every moved object within tolerance of its goal.",
+        "Visual-foresight planning (the paper's appendix B.2: sample, predict, execute the best prefix, "
+        "re-plan) on the tasks; success: every moved object within tolerance of its goal. Planner: kind, "
+        "sequences × horizon, the shortest prefix executed (the paper: 1).",
         "",
     ]
     rows = []
     for job, result in plans:
+        model, planner = job["id"].rsplit("-", 1)[-1], result.get("planner") or {}
         rows.append(
             [
-                job["id"].rsplit("-", 1)[-1],
+                Path(str(result.get("tasks", ""))).name,
+                model,
+                "–"  # random actions play sampled sequences without a planner
+                if model == "random"
+                else f"{planner.get('kind')} {planner.get('samples')} × {planner.get('horizon')}, "
+                f"≥ {planner.get('min_prefix', 1)}",
                 f"{_num(result.get('success_rate'), 2)} ± {_num(result.get('stderr'), 2)}",
-                str(result.get("trials")),
+                f"{result.get('successes')}/{result.get('trials')}",
                 _num(result.get("mean_final_distance"), 3),
+                str(result.get("replans", "")),
                 _num(result.get("replan_seconds"), 2),
             ]
         )
-    lines += _table(["model", "success rate", "trials", "mean final distance (m)", "s per re-plan"], rows)
+    header = ["tasks", "model", "planner", "success rate", "solved", "mean final distance (m)", "re-plans",
+              "s per re-plan"]  # fmt: skip
+    lines += _table(header, rows)
     lines.append("")
     for job, _ in plans:
         videos_dir = Path(job["work_dir"]) / "record"

@@ -176,7 +176,10 @@ def test_cancel_stops_at_a_checkpoint_and_resume_finishes(tmp_path: Path) -> Non
         lambda: (Path(jobs_of(runs, run_id)["train-1"]["work_dir"]) / "metrics.jsonl").exists(),
         what="training",
     )
-    ghvae("cancel", run_id, "--runs-dir", str(runs))
+    from ghvae_cli.main import main
+
+    # in this process: a fresh interpreter's start-up (seconds on a loaded machine) can outlast the stage
+    assert main(["cancel", run_id, "--runs-dir", str(runs)]) == 0
     submit.communicate(timeout=120)
     jobs = jobs_of(runs, run_id)
     assert Store(runs).run(run_id)["state"] == "cancelled" and jobs["train-1"]["state"] == "cancelled"
