@@ -1,12 +1,13 @@
-# A model that plans (docs/evaluation.md, "A plan that plans"): under an hour on 2 CPU cores, end to end
-# through the orchestrator. The demo's recipe on 2.5x the exploration data (300 episodes) with a longer
-# stage 1 (every later stage decodes through its frozen pixel decoder; in the demo, a longer stage 2 or
-# fine-tuning gained < 0.1 dB: docs/demo.md); greedy K = 1, 2 (a re-plan at K = 2 costs less than at
-# K = 3, which scored within noise of K = 2 in the demo's tests); end-to-end fine-tuning on the model's
-# own rollouts; then visual-foresight planning on the 59 reference tasks of docs/evaluation.md (two draws
-# of goal episodes: 20 of seed 1000, 40 of seed 2000), beside the simulator oracle and random actions on
-# the same tasks, with the paper's random shooting (140 x 10, 20 steps), executing at least 3 actions a
-# plan (min_prefix; the paper: 1).
+# A model that plans (docs/evaluation.md, "A plan that plans"), end to end through the orchestrator.
+# Not yet run: sized for an hour on 2 CPU cores from the demo's job times (about 55 min at their
+# fastest). The demo's recipe on 2.5x the exploration data (300 episodes) with a longer stage 1 (every
+# later stage decodes through its frozen pixel decoder; in the demo a longer stage 2 or fine-tuning
+# gained < 0.1 dB: docs/demo.md); greedy K = 1, 2 (a re-plan at K = 2 costs less than at K = 3, which
+# scored within noise of K = 2 in the demo's tests); end-to-end fine-tuning on the model's own rollouts;
+# then visual-foresight planning on the 59 reference tasks of docs/evaluation.md (two draws of goal
+# episodes: 20 of seed 1000, 40 of seed 2000), beside the simulator oracle and random actions on the same
+# tasks, with the paper's random shooting (140 x 10, 20 steps), executing at least 3 actions a plan
+# (min_prefix; the paper: 1).
 name: tabletop
 seed: 0
 dataset:
