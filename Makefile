@@ -14,7 +14,7 @@ demo: setup
 	$(UV) run ghvae submit jobs/demo.yaml
 
 test: setup
-	$(UV) run pytest -q -n auto --dist loadfile
+	$(UV) run pytest -q -n auto --dist loadgroup
 
 lint: setup
 	$(UV) run ruff check .

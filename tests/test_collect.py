@@ -25,6 +25,9 @@ from ghvae.envs import make_env
 from ghvae.envs.tabletop import WORKSPACE_HIGH, WORKSPACE_LOW
 from ghvae.errors import DataError
 
+# one worker for the whole file (make test runs pytest-xdist): its module fixture is built once
+pytestmark = pytest.mark.xdist_group("test_collect")
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 STEPS = 6
 KEYS = ["action", "observation.state", PHYSICS_KEY, "observation.render_digest", "observation.object_poses"]

@@ -95,6 +95,7 @@ def local_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     return runs, run_id
 
 
+@pytest.mark.xdist_group("local_run")  # one worker builds the module fixture once
 def test_a_tiny_plan_runs_every_job_in_its_own_process_and_stage_two_reads_the_cache(
     local_run, tmp_path: Path
 ) -> None:
@@ -273,6 +274,7 @@ def test_a_stage_with_two_processes_runs_under_torchrun(tmp_path: Path) -> None:
     assert result["world_size"] == 2 and result["replicas_identical"]
 
 
+@pytest.mark.xdist_group("local_run")  # one worker builds the module fixture once
 def test_the_ray_backend_runs_the_same_plan_with_the_same_result(local_run, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     ray_bin = Path(sys.executable).parent / "ray"

@@ -51,6 +51,9 @@ from ghvae.planning.planners import CEM, PlannerConfig, RandomShooting, l1_cost,
 from ghvae.planning.trial import run_trial
 from orchestrator.run_record import resolve_checkpoint
 
+# one worker for the whole file (make test runs pytest-xdist): its module fixture is built once
+pytestmark = pytest.mark.xdist_group("test_planning")
+
 BOUNDS = (np.full(4, -1.0), np.full(4, 1.0))
 
 

@@ -21,6 +21,9 @@ from ghvae.envs import EnvError, make_env
 from ghvae.errors import DataError
 from ghvae_cli.main import main
 
+# one worker for the whole file (make test runs pytest-xdist): its module fixture is built once
+pytestmark = pytest.mark.xdist_group("test_unseen_env")
+
 UNSEEN = "unseen_envs.mocap_box:MocapBox-v0"
 
 

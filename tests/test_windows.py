@@ -21,7 +21,11 @@ from ghvae.data.windows import WindowDataset, split_episodes
 from ghvae.errors import DataError
 
 LENGTHS = [7, 3, 9, 6, 8]
-pytestmark = pytest.mark.filterwarnings("ignore:.*shorter than a window")
+# one worker for the whole file: its module fixture is built once
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:.*shorter than a window"),
+    pytest.mark.xdist_group("test_windows"),
+]
 VIDEO, STILL = "observation.images.cam", "observation.images.still"
 
 
