@@ -136,7 +136,7 @@ def eval_video(spec: VideoEvalJob, work: Path) -> dict[str, Any]:
 
     result = evaluate_video_checkpoint(
         spec.checkpoint,
-        lambda resolution, context: open_dataset(spec.data, "val"),
+        lambda resolution, context: open_dataset(spec.data, "val"),  # the spec fixes both, as trained
         label=str(spec.data.get("source", spec.data.get("kind"))),
         split="val",
         samples=spec.samples,

@@ -36,7 +36,7 @@ evaluations:
     tasks: runs/data/tabletop-push-goals
     collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
     trials: 12
-    sequences: 64        # the paper samples 140 a re-plan; 64 keeps the demo within 15 minutes on 2 cores
+    sequences: 64        # the paper samples 140 a re-plan; fewer for the demo's time (docs/demo.md)
     max_steps: 20        # the paper runs 50; at 20 the references solve more (docs/evaluation.md)
     min_prefix: 3        # execute at least 3 actions a plan (the paper: 1): fewer re-plans, closer pushes
     references: [oracle, random]

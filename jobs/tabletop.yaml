@@ -1,6 +1,6 @@
 # A model that plans (docs/evaluation.md, "A plan that plans"), end to end through the orchestrator.
-# Not yet run: sized for an hour on 2 CPU cores from the demo's job times (about 55 min at their
-# fastest). The demo's recipe on 2.5x the exploration data (300 episodes) with a longer stage 1 (every
+# Not yet run: sized for an hour on 2 CPU cores from the demo's job times (about 50 min at their
+# fastest, an estimate: docs/evaluation.md). The demo's recipe on 2.5x the exploration data (300 episodes) with a longer stage 1 (every
 # later stage decodes through its frozen pixel decoder; in the demo a longer stage 2 or fine-tuning
 # gained < 0.1 dB: docs/demo.md); greedy K = 1, 2 (a re-plan at K = 2 costs less than at K = 3, which
 # scored within noise of K = 2 in the demo's tests); end-to-end fine-tuning on the model's own rollouts;

@@ -126,9 +126,7 @@ class EvalSpec(Spec):
     max_steps: int | None = Field(None, ge=1)
     planner: Literal["shooting", "cem"] = "shooting"
     hold: bool = False  # plan: one sampled sequence holds still (`ghvae eval plan --hold`; not the paper's)
-    min_prefix: int = Field(
-        1, ge=1
-    )  # plan: shortest prefix a re-plan executes (`--min-prefix`; 1: the paper)
+    min_prefix: int = Field(1, ge=1)  # plan: shortest prefix a re-plan executes (1: the paper's)
     references: list[Literal["oracle", "random"]] = Field(default_factory=list)
     seed: int = 0
 

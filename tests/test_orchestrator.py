@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -511,7 +512,11 @@ def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
         assert [j.id for j in jobs if j.kind == "train"] == expected
 
 
-def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("field", "value"), [("hold", True), ("min_prefix", 3)])
+def test_a_plan_evaluation_passes_its_planner_setting_to_the_planner_and_keys_apart(
+    tmp_path: Path, field: str, value: Any
+) -> None:
+    from ghvae.planning.planners import PlannerConfig
     from ghvae.specs import PlanEvalJob
     from ghvae_cli.jobs import plan_evaluation
     from orchestrator.jobs import expand
@@ -523,14 +528,18 @@ def test_a_plan_evaluation_with_hold_passes_it_to_the_planner_and_keys_apart(tmp
         "collect_tasks": GOALS,
         "references": ["oracle"],
     }
+    default = getattr(PlannerConfig(), field)
     keys, requests = {}, {}
-    for hold in (False, True):
+    for chosen in (default, value):
         _, [(_, plan)] = load_plan(
-            write_plan(tmp_path, f"hold{hold}", evaluations=[{**evaluation, "hold": hold}])
+            write_plan(tmp_path, f"{field}{chosen}", evaluations=[{**evaluation, field: chosen}])
         )
         job = next(j for j in expand(plan) if j.id == "eval-plan-1-oracle")
-        keys[hold], requests[hold] = job.key, plan_evaluation(PlanEvalJob(**job.spec), tmp_path)
-    assert requests[True].planner.hold and not requests[False].planner.hold and keys[True] != keys[False]
+        if chosen == default:
+            assert field not in job.spec  # absent at its default: the keys of earlier runs still hold
+        keys[chosen], requests[chosen] = job.key, plan_evaluation(PlanEvalJob(**job.spec), tmp_path)
+    assert getattr(requests[value].planner, field) == value
+    assert getattr(requests[default].planner, field) == default and keys[value] != keys[default]
 
 
 def test_a_plan_evaluation_without_max_steps_leaves_the_trial_length_to_the_task_set(tmp_path: Path) -> None:

@@ -199,6 +199,9 @@ def test_min_prefix_executes_the_best_prefix_among_the_longer_ones(min_prefix: i
         brightness_rollout, goal, np.random.default_rng(0), max_length=2
     )
     assert short.best_length == 2
+    # CEM refits to elites ranked by the same executable prefixes, and its plan keeps the floor
+    cem = make_planner(PlannerConfig(kind="cem", samples=40, min_prefix=min_prefix), dist)
+    assert cem.plan(brightness_rollout, goal, np.random.default_rng(0)).best_length >= min_prefix
     with pytest.raises(GhvaeError, match="min_prefix"):
         PlannerConfig(min_prefix=0).validate()
 

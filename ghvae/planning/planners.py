@@ -91,9 +91,8 @@ def _executable(costs: torch.Tensor, min_prefix: int) -> tuple[torch.Tensor, int
     return costs[:, skipped:], skipped
 
 
-def _best_prefix(costs: torch.Tensor, min_prefix: int = 1) -> tuple[int, int, float]:
-    """(b*, T*) = argmin over sequences b and lengths T' >= min_prefix of cost[b, T'-1]; T* from 1."""
-    allowed, skipped = _executable(costs, min_prefix)
+def _best_prefix(allowed: torch.Tensor, skipped: int) -> tuple[int, int, float]:
+    """(b*, T*) = argmin over sequences b and the executable lengths T' of cost[b, T'-1]; T* from 1."""
     b, t = divmod(int(torch.argmin(allowed).item()), allowed.shape[1])
     return b, skipped + t + 1, float(allowed[b, t])
 
@@ -146,13 +145,13 @@ class CEM:
             actions = d.sample(rng, (c.samples, horizon), mean=mean, std=std, gripper_p=p)
             actions = _with_hold(actions, c, d, last)
             frames = rollout(actions)
-            costs = l1_cost(frames, goal)
-            b, t, cost = _best_prefix(costs, c.min_prefix)
+            allowed, skipped = _executable(l1_cost(frames, goal), c.min_prefix)
+            b, t, cost = _best_prefix(allowed, skipped)
             if best is None or cost < best.cost:
                 best = ActionPlan(actions[b, :t].copy(), frames[b].detach().cpu(), cost, 0, b, t)
             if round_ == rounds - 1:
                 break
-            order = torch.argsort(_executable(costs, c.min_prefix)[0].min(dim=1).values).numpy()
+            order = torch.argsort(allowed.min(dim=1).values).numpy()
             elites = actions[order[: c.elites]].astype(np.float64)
             mean = c.momentum * mean + (1 - c.momentum) * elites.mean(0)
             std = np.maximum(c.momentum * std + (1 - c.momentum) * elites.std(0), floor)
