@@ -14,7 +14,7 @@ name: ablations
 seed: 0
 dataset:
   root: runs/data/tabletop-push-explore
-  collect: {env: tabletop-push, episodes: 120, steps: 20, workers: 1, seed: 0, policy: explore}
+  collect: {env: tabletop-push, episodes: 120, steps: 20, workers: 2, seed: 0, policy: explore}
   resolution: 64
   context: 2
   horizon: 10

@@ -1,13 +1,13 @@
 # A model that plans (docs/evaluation.md, "A plan that plans"), end to end through the orchestrator.
-# Not yet run: sized for an hour on 2 CPU cores from the demo's job times (about 50 min at their
-# fastest, an estimate: docs/evaluation.md). The demo's recipe on 2.5x the exploration data (300 episodes) with a longer stage 1 (every
-# later stage decodes through its frozen pixel decoder; in the demo a longer stage 2 or fine-tuning
-# gained < 0.1 dB: docs/demo.md); greedy K = 1, 2 (a re-plan at K = 2 costs less than at K = 3, which
-# scored within noise of K = 2 in the demo's tests); end-to-end fine-tuning on the model's own rollouts;
-# then visual-foresight planning on the 59 reference tasks of docs/evaluation.md (two draws of goal
-# episodes: 20 of seed 1000, 40 of seed 2000), beside the simulator oracle and random actions on the same
-# tasks, with the paper's random shooting (140 x 10, 20 steps), executing at least 3 actions a plan
-# (min_prefix; the paper: 1).
+# Measured on 2 CPU cores: 37.7 min of jobs (two submissions: the first, at the paper's 140 sequences,
+# was cancelled in planning, which would have taken ~70 min; the second reused its stages by key); the final model beats
+# copy-last-frame by 2.97 dB / 0.018 SSIM and solves 36% +- 6 of the 59 tasks (oracle 68%, random 7%).
+# The demo's recipe on 2.5x the exploration data (300 episodes) with a longer stage 1 (every later stage
+# decodes through its frozen pixel decoder); greedy K = 1, 2; end-to-end fine-tuning on the model's own
+# rollouts; then visual-foresight planning on the 59 reference tasks of docs/evaluation.md (two draws of
+# goal episodes: 20 of seed 1000, 40 of seed 2000), beside the simulator oracle and random actions on the
+# same tasks and planner: random shooting 64 x 10 (the paper: 140), 20 steps, executing at least 3
+# actions a plan (min_prefix; the paper: 1).
 name: tabletop
 seed: 0
 dataset:
@@ -41,6 +41,7 @@ evaluations:
     tasks: runs/data/tabletop-push-goals
     collect_tasks: {env: tabletop-push, episodes: 20, steps: 12, seed: 1000, policy: goal}
     trials: 20
+    sequences: 64        # the demo's; at the paper's 140 the model's planning alone would take ~70 min here
     max_steps: 20
     min_prefix: 3
     references: [oracle, random]
@@ -49,6 +50,7 @@ evaluations:
     tasks: runs/data/tabletop-push-goals-2000
     collect_tasks: {env: tabletop-push, episodes: 40, steps: 12, seed: 2000, policy: goal}
     trials: 39
+    sequences: 64
     max_steps: 20
     min_prefix: 3
     references: [oracle, random]

@@ -19,6 +19,9 @@ from ghvae.config import ModelConfig
 from ghvae.specs import CollectSpec
 from orchestrator.plan import EvalSpec, Plan, model_config
 
+# (job kind, spec field) pairs that say how a job runs, not what it writes: left out of its key
+UNKEYED = {("collect", "workers")}
+
 
 @dataclass
 class Job:
@@ -31,8 +34,11 @@ class Job:
     key: str = ""
 
     def compute_key(self, dep_keys: list[str]) -> None:
+        """The key names what determines the job's output, so two plans share a job exactly when it would
+        write the same thing: a collection's worker count does not (episode i depends on (seed, i) only)."""
+        spec = {k: v for k, v in self.spec.items() if (self.kind, k) not in UNKEYED}
         material = json.dumps(
-            {"kind": self.kind, "spec": self.spec, "deps": dep_keys}, sort_keys=True, default=str
+            {"kind": self.kind, "spec": spec, "deps": dep_keys}, sort_keys=True, default=str
         )
         self.key = f"{self.kind}-{hashlib.sha256(material.encode()).hexdigest()[:16]}"
 

@@ -132,7 +132,8 @@ def run_plan(store: Store, run_id: str) -> Plan:
     overrides = json.loads(run["overrides"])
     from orchestrator.plan import sweep_members
 
-    data = next(d for o, d in sweep_members(raw, run["plan_path"]) if o == overrides)
+    # the store keeps a member's overrides as JSON, whose keys are text: `per_module: {1: ...}` is {"1": ...}
+    data = next(d for o, d in sweep_members(raw, run["plan_path"]) if json.loads(json.dumps(o)) == overrides)
     return validate_plan_mapping(data, run["plan_path"])
 
 

@@ -497,6 +497,39 @@ def test_a_sweep_expands_into_one_run_per_member() -> None:
     assert plans[0][1].key == plans[2][1].key and plans[0][1].key != plans[1][1].key
 
 
+def test_a_collection_with_more_workers_is_the_same_job(tmp_path: Path) -> None:
+    """Episode i depends on (seed, i) only, so the worker count stays out of every key: a plan that only
+    collects with more workers reuses another's data and stages; a different seed does not."""
+    from orchestrator.jobs import expand
+
+    def keys(**collect) -> dict[str, str]:
+        raw = json.loads(json.dumps(TINY_PLAN))
+        raw["dataset"].pop("synthetic")
+        raw["dataset"]["root"] = str(tmp_path / "data")
+        raw["dataset"]["collect"] = {"env": "tabletop-push", "episodes": 4, "steps": 6, "policy": "explore"}
+        raw["dataset"]["collect"].update(collect)
+        (tmp_path / "p.yaml").write_text(yaml.safe_dump(raw))
+        return {j.id: j.key for j in expand(load_plan(tmp_path / "p.yaml")[1][0][1])}
+
+    one, two, seeded = keys(workers=1), keys(workers=2), keys(workers=1, seed=1)
+    assert one == two
+    assert all(seeded[i] != one[i] for i in one)
+
+
+def test_every_run_of_a_sweep_reads_back_its_own_member_plan(tmp_path: Path) -> None:
+    """A member's overrides go through the store as JSON; per-module keys (ints in YAML) come back as text,
+    and the scheduler must still find the member (it once raised StopIteration launching such a run)."""
+    from orchestrator.scheduler import create_runs, run_plan
+
+    members = [{}, {"stages.per_module": {2: {"steps": 5}}}, {"model.modules": 1}]
+    plan = write_plan(tmp_path, "swept", sweep={"members": members})
+    runs = tmp_path / "runs"
+    run_ids = create_runs(plan, runs)
+    plans = [run_plan(Store(runs), run_id) for run_id in run_ids]
+    assert [p.stages.for_module(2).steps for p in plans[:2]] == [12, 5]
+    assert [p.model.modules for p in plans] == [2, 2, 1]
+
+
 @pytest.mark.parametrize("plan", sorted((REPO / "jobs").glob("*.yaml")), ids=lambda p: p.name)
 def test_every_shipped_plan_validates_and_expands(plan: Path) -> None:
     """Every field is checked here; what a plan names on disk (the RoboNet export) may be elsewhere."""
