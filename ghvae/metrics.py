@@ -22,6 +22,7 @@ import torch
 
 from ghvae.errors import GhvaeError
 
+MOVING_THRESHOLD = 4 / 255  # a pixel moves when a channel changes by more than this (stored video: <= 1/255)
 PSNR_CAP_DB = 40.0  # per-frame PSNR cap: an RMS error of 2.55/255; a model reaches it on a near-exact frame
 I3D_FILE = "i3d_torchscript.pt"
 I3D_ENV = "GHVAE_I3D_TORCHSCRIPT"  # an explicit path to the I3D TorchScript file
@@ -57,13 +58,52 @@ def psnr(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarra
     return PSNR_CAP_DB if mse <= 10 ** (-PSNR_CAP_DB / 10) else float(-10 * np.log10(mse))
 
 
-def ssim(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:
-    """SSIM of one frame [3, H, W] in [0, 1] (scikit-image, 7x7 window, channels averaged)."""
+def _ssim_window(height: int, width: int) -> int:
+    """scikit-image's window: 7x7, or the largest odd size a smaller frame allows."""
+    return min(7, *[s if s % 2 else s - 1 for s in (height, width)])
+
+
+def ssim_map(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> np.ndarray:
+    """Per-pixel SSIM [H', W'] of one frame [3, H, W] (scikit-image), channels averaged, without the
+    border scikit-image leaves out of its mean: its mean is `ssim`, so the means of its parts (the
+    pixels that move and the others) add up to it."""
     from skimage.metrics import structural_similarity
 
     a, b = _as_hwc(prediction), _as_hwc(target)
-    win = min(7, *[s if s % 2 else s - 1 for s in a.shape[:2]])
-    return float(structural_similarity(b, a, data_range=1.0, channel_axis=-1, win_size=win))
+    win = _ssim_window(*a.shape[:2])
+    full = structural_similarity(b, a, data_range=1.0, channel_axis=-1, win_size=win, full=True)[1]
+    pad = (win - 1) // 2
+    return full[pad : full.shape[0] - pad, pad : full.shape[1] - pad].mean(-1)
+
+
+def ssim(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:
+    """SSIM of one frame [3, H, W] in [0, 1] (scikit-image, 7x7 window, channels averaged)."""
+    return float(ssim_map(prediction, target).mean())
+
+
+def moving_pixels(
+    truth: torch.Tensor, reference: torch.Tensor, threshold: float = MOVING_THRESHOLD
+) -> np.ndarray:
+    """The pixels whose SSIM window sees motion: [T, H', W'] bool, cropped as `ssim_map` is.
+
+    A pixel changes when a channel of the true frame [T, 3, H, W] differs from `reference` [3, H, W]
+    (the last context frame) by more than `threshold`; every pixel within SSIM's window of one counts as
+    moving, so the others are the pixels whose SSIM a copied frame cannot lose.
+    """
+    changed = (truth - reference).abs().amax(dim=1, keepdim=True) > threshold
+    win = _ssim_window(*changed.shape[-2:])
+    pad = (win - 1) // 2
+    seen = torch.nn.functional.max_pool2d(changed.float(), win, stride=1, padding=pad)[:, 0] > 0
+    return seen[:, pad : seen.shape[1] - pad, pad : seen.shape[2] - pad].numpy()
+
+
+def region_ssim(
+    frames: torch.Tensor, truth: torch.Tensor, moving: np.ndarray
+) -> tuple[float | None, float | None]:
+    """Mean SSIM of frames [T, 3, H, W] against truth over the `moving` pixels [T, H', W'] and over the
+    others, pooled over the horizon; None for a region without pixels."""
+    maps = np.stack([ssim_map(frames[t], truth[t]) for t in range(truth.shape[0])])
+    return tuple(float(maps[mask].mean()) if mask.any() else None for mask in (moving, ~moving))
 
 
 def frame_scores(samples: torch.Tensor, truth: torch.Tensor, metric: str = "psnr") -> np.ndarray:

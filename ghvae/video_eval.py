@@ -12,7 +12,9 @@ Beside it, on the same frames:
   simulator replays both action sequences from the window's last context state, and the same difference
   between its two renders is the figure a model that follows its actions should match
   (`action_sensitivity_truth`); the model's rollout under the other actions is then also scored
-  against the simulator's render of them (`counterfactual_psnr`, beside copy's).
+  against the simulator's render of them (`counterfactual_psnr`, beside copy's);
+- **SSIM split by motion**: over the pixels whose SSIM window sees the truth change after the context
+  (the arm) and over the rest, where a copied frame is exact (`ssim_moving`, `ssim_static`).
 """
 
 from __future__ import annotations
@@ -83,6 +85,9 @@ class Replayer:
 
 
 # -- scores ------------------------------------------------------------------------------------------
+REGION_KEYS = ("ssim_moving", "ssim_static", "copy_last_ssim_moving", "copy_last_ssim_static")
+
+
 @dataclass
 class Scores:
     """Per-window results of one scored quantity: the window's mean and its per-step row."""
@@ -115,12 +120,30 @@ class VideoScores:
     counterfactual_psnr: list[float] = field(default_factory=list)
     counterfactual_copy_psnr: list[float] = field(default_factory=list)
     lpips: list[float] = field(default_factory=list)
+    moving_share: list[float] = field(default_factory=list)
+    regions: dict[str, list[float]] = field(default_factory=dict)
 
     def score_window(self, samples: torch.Tensor, truth: torch.Tensor, last_context: torch.Tensor) -> None:
         copied = last_context.expand_as(truth)[None]
         for name in ("psnr", "ssim"):
             getattr(self, name).add(*best_of(samples, truth, name))
             getattr(self, f"copy_last_{name}").add(*best_of(copied, truth, name))
+        self._score_regions(samples, copied, truth, last_context)
+
+    def _score_regions(
+        self, samples: torch.Tensor, copied: torch.Tensor, truth: torch.Tensor, last_context: torch.Tensor
+    ) -> None:
+        """SSIM split into the pixels that see motion after the context (the arm, pushed objects) and
+        the rest, for the sample whose whole-frame SSIM is best: whole-frame SSIM mixes how well a model
+        draws the arm with how much of the static background it damages, where copying is exact."""
+        moving = metrics.moving_pixels(truth, last_context)
+        self.moving_share.append(float(moving.mean()))
+        best = int(np.argmax(metrics.frame_scores(samples, truth, "ssim").mean(1)))
+        for prefix, frames in (("", samples[best]), ("copy_last_", copied[0])):
+            parts = metrics.region_ssim(frames, truth, moving)
+            for region, value in zip(("moving", "static"), parts, strict=True):
+                if value is not None:
+                    self.regions.setdefault(f"{prefix}ssim_{region}", []).append(value)
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -132,6 +155,8 @@ class VideoScores:
             ("counterfactual_psnr", self.counterfactual_psnr),
             ("counterfactual_copy_last_psnr", self.counterfactual_copy_psnr),
             ("lpips", self.lpips),
+            ("moving_share", self.moving_share),
+            *[(name, self.regions.get(name, [])) for name in REGION_KEYS],
         )
         for name, values in pairs:
             mean, stderr = metrics.mean_and_stderr(values) if values else (None, None)

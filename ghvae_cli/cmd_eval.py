@@ -367,8 +367,22 @@ def evaluate_video_checkpoint(
 def video_summary(r: dict[str, Any]) -> str:
     lines = [
         f"{r['windows']} windows, best of {r['samples']}: PSNR {r['psnr']:.2f} ± {r['psnr_stderr']:.2f} dB, "
-        f"SSIM {r['ssim']:.3f} ± {r['ssim_stderr']:.3f}"
+        f"SSIM {r['ssim']:.3f} ± {r['ssim_stderr']:.3f}",
+        f"copy the last context frame (same windows): PSNR {r['copy_last_psnr']:.2f} dB, "
+        f"SSIM {r['copy_last_ssim']:.3f}",
     ]
+    if r.get("ssim_moving") is not None:
+        lines.append(
+            f"SSIM where the truth changes after the context ({r['moving_share']:.1%} of pixels): "
+            f"{r['ssim_moving']:.3f} (copy {r['copy_last_ssim_moving']:.3f}); elsewhere "
+            f"{r['ssim_static']:.3f} (copy {r['copy_last_ssim_static']:.3f})"
+        )
+    if r.get("action_sensitivity") is not None:
+        truth = r.get("action_sensitivity_truth")
+        lines.append(
+            f"action sensitivity {r['action_sensitivity']:.4f}"
+            + (f" (simulator {truth:.4f})" if truth is not None else "")
+        )
     if r["lpips"] is not None:
         lines.append(f"LPIPS {r['lpips']:.4f} ± {r['lpips_stderr']:.4f}")
     if r["fvd"] is not None:

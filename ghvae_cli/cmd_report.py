@@ -92,7 +92,8 @@ def stages_section(jobs: list[dict[str, Any]], videos: dict[str, Any], run_dir: 
         "from the context frames (best of N samples, per-frame PSNR capped at 40 dB) beside copying the "
         "last context frame on the same windows. Action sensitivity: the mean absolute pixel change of the "
         "rollout when the window's actions are swapped for another window's (same noise); `truth` is the "
-        "same change in the simulator's replay of both. Pictures: top row ground truth, below the samples.",
+        "same change in the simulator's replay of both. SSIM, moving pixels: over the pixels where the "
+        "truth differs from the last context frame (the arm, pushed objects). Pictures: top row ground truth, below the samples.",
         "",
     ]
     rows, pictures, copy = [], [], None
@@ -112,6 +113,7 @@ def stages_section(jobs: list[dict[str, Any]], videos: dict[str, Any], run_dir: 
                 _num(video.get("psnr"), 2),
                 (f"{gain:+.2f}" if gain is not None else "–"),
                 _num(video.get("ssim"), 3),
+                _num(video.get("ssim_moving"), 3),
                 _num(video.get("action_sensitivity"), 4),
                 _num(result.get("seconds"), 0),
             ]
@@ -130,6 +132,7 @@ def stages_section(jobs: list[dict[str, Any]], videos: dict[str, Any], run_dir: 
                 _num(copy["copy_last_psnr"], 2),
                 "±0.00",
                 _num(copy["copy_last_ssim"], 3),
+                _num(copy.get("copy_last_ssim_moving"), 3),
                 f"0 (truth {_num(copy.get('action_sensitivity_truth'), 4)})",
                 "–",
             ],
@@ -142,6 +145,7 @@ def stages_section(jobs: list[dict[str, Any]], videos: dict[str, Any], run_dir: 
         "PSNR (rollout)",
         "vs copy (dB)",
         "SSIM",
+        "SSIM, moving pixels",
         "action sensitivity",
         "seconds",
     ]

@@ -179,6 +179,38 @@ def test_copy_last_frame_baseline_matches_a_hand_computed_case(tiny_checkpoint: 
     assert result["copy_last_psnr"] == pytest.approx((step_one + 40.0) / 2)
     assert result["copy_last_ssim_per_step"][1] == pytest.approx(1.0) and result["copy_last_ssim"] < 1.0
     assert result["windows"] == 1 and result["psnr_cap_db"] == 40.0
+    # every pixel changes at step one (10 levels > the threshold), none at step two: the split of SSIM
+    assert result["moving_share"] == pytest.approx(0.5)
+    assert result["copy_last_ssim_moving"] == pytest.approx(result["copy_last_ssim_per_step"][0])
+    assert result["copy_last_ssim_static"] == pytest.approx(1.0)
+    # the model's parts add up to its whole-frame SSIM (one window: the mean over windows is the window's)
+    share = result["moving_share"]
+    parts = share * result["ssim_moving"] + (1 - share) * result["ssim_static"]
+    assert parts == pytest.approx(result["ssim"])
+
+
+def test_ssim_map_averages_to_ssim_and_moving_pixels_mark_what_changed() -> None:
+    rng = np.random.default_rng(0)
+    truth = torch.from_numpy(rng.uniform(0, 1, (2, 3, 20, 20)).astype(np.float32))
+    reference = truth[0].clone()
+    guess = (truth + 0.05 * torch.from_numpy(rng.standard_normal(truth.shape).astype(np.float32))).clamp(0, 1)
+    assert metrics.ssim_map(guess[1], truth[1]).mean() == pytest.approx(metrics.ssim(guess[1], truth[1]))
+    truth[1] = reference  # the frame after: the same, but a square changes; a 1/255 flicker does not count
+    truth[1, :, 5:9, 5:9] = 1 - truth[1, :, 5:9, 5:9]
+    truth[1, :, 12:, 12:] += 1 / 255
+    moving = metrics.moving_pixels(truth, reference)
+    assert moving.shape == (2, 14, 14)  # cropped by the 7x7 window's border, as the SSIM map is
+    # the square (rows and columns 5-8) and every pixel whose 7x7 window reaches it: 2-11, cropped by 3
+    expected = np.zeros((14, 14), bool)
+    expected[0:9, 0:9] = True
+    assert not moving[0].any() and (moving[1] == expected).all()
+    copied = reference.expand_as(truth)
+    moving_ssim, static_ssim = metrics.region_ssim(copied, truth, moving)
+    assert moving_ssim < 0.9 and static_ssim == pytest.approx(1.0, abs=1e-3)  # the flicker costs nothing
+    share = moving.mean()
+    whole = np.mean([metrics.ssim(copied[t], truth[t]) for t in range(2)])
+    assert share * moving_ssim + (1 - share) * static_ssim == pytest.approx(whole)
+    assert metrics.region_ssim(truth, truth, np.zeros_like(moving)) == (None, pytest.approx(1.0))
 
 
 def test_action_sensitivity_is_zero_for_identical_actions_and_positive_for_a_model_that_uses_them() -> None:
