@@ -13,7 +13,7 @@ import yaml
 
 from ghvae.errors import GhvaeError, check_known_fields
 
-OUTPUTS = ("direct", "composite", "warp", "anchored")
+OUTPUTS = ("direct", "composite", "warp")
 # Model kinds, as configurations know them before any model is built (plans are checked without torch);
 # ghvae.build.KINDS builds them. A hierarchical kind is a stack of `modules`, trainable module by module
 # (greedy stages); the others have one level and train end to end.
@@ -68,7 +68,7 @@ class ModelConfig:
     posterior_std: float = 0.1  # the posterior's fixed standard deviation (paper: for stability)
     decoder_actions: bool = False  # a_t also enters every decoder: p(x_{t+1} | x_t, a_t, z) (appendix C)
     prior_state: bool = False  # the top-down projection also reads the prior's recurrent state (see model)
-    output: str = "direct"  # the bottom decoder's frame: one of OUTPUTS (model.FrameHead)
+    output: str = "direct"  # the bottom decoder's frame: "direct", "composite" or "warp" (model.FrameHead)
     groups: int = 8  # GroupNorm groups (batch-size independent, so batch 1 behaves like batch 32)
     svg: SVGConfig | None = None  # kind: svg only; None: SVGConfig's defaults
 

@@ -49,11 +49,7 @@ class FrameHead(nn.Module):
       mask, x_{t+1} = m * x_t + (1 - m) * colours: unchanged pixels are copied.
     - `warp`: the same convolutions also give a flow f (pixels), and x_t is moved along it before
       compositing, x_{t+1} = m * x_t(p + f) + (1 - m) * colours: a moved arm keeps its pixels.
-    - `anchored`: `warp` with a third source, the last context frame x_c, which the convolutions also
-      read: x_{t+1} = m_w * x_t(p + f) + m_c * x_c + m_s * colours (softmax masks). In a rollout x_t is
-      the model's own prediction, re-warped and re-blended every step, so a static background decays;
-      taken from x_c it stays exact however long the rollout.
-    The copy mask starts near 1 and the flow at 0, so a new model copies its input frame.
+    The mask starts near 1 and the flow at 0, so a new model copies its input frame.
     """
 
     def __init__(self, mode: str, features: int, channels: int) -> None:
@@ -61,35 +57,27 @@ class FrameHead(nn.Module):
         self.mode = mode
         if mode == "direct":
             return
-        self.flow_channels = 2 if mode in ("warp", "anchored") else 0
-        self.sources = 3 if mode == "anchored" else 1  # mask logits: one sigmoid, or a softmax over three
-        inputs = features + channels * (2 if mode == "anchored" else 1)
+        self.flow_channels = 2 if mode == "warp" else 0
         self.net = nn.Sequential(
             nn.SiLU(),
-            nn.Conv2d(inputs, features, 3, padding=1),
+            nn.Conv2d(features + channels, features, 3, padding=1),
             nn.SiLU(),
-            nn.Conv2d(features, self.flow_channels + channels + self.sources, 3, padding=1),
+            nn.Conv2d(features, self.flow_channels + channels + 1, 3, padding=1),
         )
         with torch.no_grad():
             last = self.net[-1]
             last.weight[: self.flow_channels].zero_()
             last.bias[: self.flow_channels].zero_()
-            last.bias[-self.sources].fill_(MASK_BIAS)  # the first mask: x_t (moved)
+            last.bias[-1].fill_(MASK_BIAS)
 
-    def forward(
-        self, y: torch.Tensor, frame: torch.Tensor, anchor: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def forward(self, y: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         if self.mode == "direct":
             return torch.sigmoid(y)
-        anchors = [anchor] if self.mode == "anchored" else []
-        y = self.net(torch.cat([y, frame, *anchors], dim=1))
-        flow, colours, masks = y.split([self.flow_channels, frame.shape[1], self.sources], dim=1)
+        y = self.net(torch.cat([y, frame], dim=1))
+        flow, colours, mask = y.split([self.flow_channels, frame.shape[1], 1], dim=1)
         source = warp(frame, flow) if self.flow_channels else frame
-        if self.mode != "anchored":
-            mask = torch.sigmoid(masks)
-            return mask * source + (1 - mask) * torch.sigmoid(colours)
-        m = torch.softmax(masks, dim=1)
-        return m[:, :1] * source + m[:, 1:2] * anchor + m[:, 2:] * torch.sigmoid(colours)
+        mask = torch.sigmoid(mask)
+        return mask * source + (1 - mask) * torch.sigmoid(colours)
 
 
 def warp(frame: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
@@ -138,13 +126,12 @@ class Decoder(nn.Module):
         top_down: torch.Tensor,
         action: torch.Tensor | None = None,
         frame: torch.Tensor | None = None,
-        anchor: torch.Tensor | None = None,
     ) -> torch.Tensor:
         inputs = [skip, top_down]
         if self.action_dim:
             inputs.append(tile_action(action, skip.shape[-2], skip.shape[-1]))
         y = self.body(torch.cat(inputs, dim=1))
-        return self.out(y, frame, anchor) if self.is_bottom else self.out(y)
+        return self.out(y, frame) if self.is_bottom else self.out(y)
 
 
 class LatentHead(nn.Module):
@@ -298,20 +285,18 @@ class GHVAE(nn.Module):
         latent: torch.Tensor,
         top: int,
         frame: torch.Tensor,
-        anchor: torch.Tensor,
         action: torch.Tensor,
         options: StepOptions = StepOptions(),
     ) -> torch.Tensor:
         """The projection's input (LatentHead.projection_input of z^top_{t+1}), the skips h^1_t..h^top_t,
-        x_t, the last context frame x_c and a_t -> the predicted frame x_{t+1}.
+        x_t and a_t -> the predicted frame x_{t+1}.
 
-        Every decoder below the top runs; a_t reaches them only with `decoder_actions`, x_t and x_c only
-        the bottom one's FrameHead (config.output: x_t unless `direct`, x_c with `anchored`).
+        Every decoder below the top runs; a_t reaches them only with `decoder_actions`, x_t only the bottom
+        one with `pixel_skip`.
         """
         signal = self._run(self.stack[top - 1].latent.project, top, options, latent)
         for j in range(top, 0, -1):
-            decoder = self.stack[j - 1].decoder
-            signal = self._run(decoder, j, options, skips[j - 1], signal, action, frame, anchor)
+            signal = self._run(self.stack[j - 1].decoder, j, options, skips[j - 1], signal, action, frame)
         return signal
 
     def _run(self, net: nn.Module, level: int, options: StepOptions, *inputs: torch.Tensor) -> torch.Tensor:
@@ -327,7 +312,7 @@ class GHVAE(nn.Module):
 
     def _frozen_call(self, net: nn.Module, *inputs: torch.Tensor) -> torch.Tensor:
         dtype = next(net.parameters()).dtype
-        return net(*(x.to(dtype) if x is not None else None for x in inputs)).float()
+        return net(*(x.to(dtype) for x in inputs)).float()
 
     # -- training objective -----------------------------------------------------------------------
     def loss(
@@ -394,9 +379,8 @@ class GHVAE(nn.Module):
         latent = head.projection_input(z.flatten(0, 1), state)
         skips = [h[:, context - 1 : -1].flatten(0, 1) for h in hs]
         inputs = frames[:, context - 1 : -1].flatten(0, 1)
-        anchors = frames[:, context - 1 : context].expand_as(frames[:, context - 1 : -1]).flatten(0, 1)
         step_actions = actions[:, context - 1 :].flatten(0, 1)
-        return self.decode(skips, latent, top, inputs, anchors, step_actions, options), priors
+        return self.decode(skips, latent, top, inputs, step_actions, options), priors
 
     def _rollout_steps(
         self,
@@ -420,7 +404,7 @@ class GHVAE(nn.Module):
                 skips = self.encode(frame, top, options=options)
             prior, state = head.prior_step(skips[-1], actions[:, t], state)
             latent = head.projection_input(z[:, i], state)
-            frame = self.decode(skips, latent, top, frame, frames[:, context - 1], actions[:, t], options)
+            frame = self.decode(skips, latent, top, frame, actions[:, t], options)
             predictions.append(frame)
             priors.append(prior)
         return torch.stack(predictions, 1).flatten(0, 1), priors
@@ -462,13 +446,12 @@ class GHVAE(nn.Module):
         for t in range(num_context - 1):
             h_top = self.encode(frames[:, t], top)[-1]
             _, state = head.prior_step(h_top, all_actions[:, t], state)
-        frame = anchor = frames[:, -1]
+        frame = frames[:, -1]
         outputs = []
         for t in range(steps):
             hs = self.encode(frame, top)
             prior, state = head.prior_step(hs[-1], all_actions[:, num_context - 1 + t], state)
             action = all_actions[:, num_context - 1 + t]
-            latent = head.projection_input(prior.sample(generator), state)
-            frame = self.decode(hs, latent, top, frame, anchor, action)
+            frame = self.decode(hs, head.projection_input(prior.sample(generator), state), top, frame, action)
             outputs.append(frame)
         return torch.stack(outputs, 1).unflatten(0, (batch, num_samples))

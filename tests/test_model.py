@@ -202,7 +202,7 @@ def test_warp_moves_pixels_by_the_flow_and_zero_flow_is_the_identity() -> None:
     assert torch.allclose(warp(frame, flow)[..., 2:, :-1], frame[..., :-2, 1:], atol=1e-6)
 
 
-@pytest.mark.parametrize("output", ["composite", "warp", "anchored"])
+@pytest.mark.parametrize("output", ["composite", "warp"])
 def test_a_new_model_with_a_pixel_path_starts_by_copying_its_input(output: str) -> None:
     frames, actions = make_batch(batch=1, length=4)
 
@@ -212,27 +212,6 @@ def test_a_new_model_with_a_pixel_path_starts_by_copying_its_input(output: str) 
 
     # the mask starts at 0.95 on x_t: a few hundredths from copying; the paper's direct output is not
     assert distance_from_copying(output) < 0.05 < 0.15 < distance_from_copying("direct")
-
-
-def test_an_anchored_model_can_keep_the_last_context_frame_over_a_whole_rollout() -> None:
-    from ghvae.model import FrameHead
-
-    frames, actions = make_batch(batch=2, length=8)
-    model = tiny(2, output="anchored", decoder_actions=True).eval()
-    head = next(m for m in model.modules() if isinstance(m, FrameHead))
-    with torch.no_grad():  # every pixel from x_c: mask logits (x_t, x_c, colours) = (0, 40, 0)
-        head.net[-1].weight[-3:].zero_()
-        head.net[-1].bias[-3:] = torch.tensor([0.0, 40.0, 0.0])
-    sample = model.predict(frames[:, :2], actions[:, 1:], 1)[:, 0]  # [B, 6, 3, H, W]
-    assert torch.allclose(sample, frames[:, 1:2].expand_as(sample), atol=1e-5)
-    # teacher forcing and rollout read the same x_c: the loss is the context frame's error either way
-    model.train()
-    torch.manual_seed(0)
-    forced = model.loss(frames, actions, context=2).mse
-    torch.manual_seed(0)
-    rolled = model.loss(frames, actions, context=2, rollout=True).mse
-    copy = (frames[:, 2:] - frames[:, 1:2]).square().mean()
-    assert forced == pytest.approx(float(copy), rel=1e-4) and rolled == pytest.approx(float(copy), rel=1e-4)
 
 
 def test_rollout_loss_continues_from_its_own_predictions() -> None:
