@@ -3,8 +3,8 @@
     uv run python bench/ablation_tables.py [--runs-dir runs] [--name ablations]
 
 Reads the newest sweep of that plan name from the run store: every trained model's validation terms and
-rollout metrics (best of N samples, mean ± standard error over held-out windows) beside copy-last-frame
-on the same windows, its action sensitivity, its total training steps, each stage's estimated peak
+rollout metrics (best of N samples, mean ± standard error over held-out windows; SSIM also on the pixels
+that see motion, where the evaluation measured it) beside copy-last-frame on the same windows, its action sensitivity, its total training steps, each stage's estimated peak
 memory, and the planning results (success ± standard error over trials). Prints Markdown.
 """
 
@@ -69,6 +69,17 @@ MEMBER_ORDER = [
 ]
 
 
+def _num(value: float | None) -> str:
+    return f"{value:.3f}" if value is not None else "–"
+
+
+def _moving(video: dict[str, Any]) -> str:
+    """SSIM on the pixels that see motion (docs/evaluation.md), where the evaluation measured it."""
+    if video.get("ssim_moving") is None:
+        return "–"
+    return f"{video['ssim_moving']:.3f} ({video['ssim_moving'] - video['copy_last_ssim_moving']:+.3f})"
+
+
 def _steps_before(job: dict[str, Any], jobs: dict[str, dict[str, Any]]) -> int:
     """Training steps of this model and every stage it started from (the budget it had in total)."""
     steps = int(_result(job).get("steps") or 0)
@@ -105,6 +116,7 @@ def tables(store: Store, name: str) -> str:
                     f"| {train.get('val_mse', float('nan')):.5f} "
                     f"| {video['psnr']:.2f} ± {video['psnr_stderr']:.2f} ({video['psnr'] - video['copy_last_psnr']:+.2f}) "
                     f"| {video['ssim']:.3f} ± {video['ssim_stderr']:.3f} ({video['ssim'] - video['copy_last_ssim']:+.3f}) "
+                    f"| {_moving(video)} "
                     f"| {video['action_sensitivity']:.4f} "
                     f"| {estimated.get(Path(trained['work_dir']).name, 0) / 1e6:.0f} |"
                 )
@@ -126,7 +138,7 @@ def tables(store: Store, name: str) -> str:
     baseline = (
         f"| copy last frame (no model) | – | – | – | – | – | {copy['copy_last_psnr']:.2f} ± "
         f"{copy['copy_last_psnr_stderr']:.2f} | {copy['copy_last_ssim']:.3f} ± {copy['copy_last_ssim_stderr']:.3f} "
-        f"| 0 (truth {copy['action_sensitivity_truth'] or float('nan'):.4f}) | – |"
+        f"| {_num(copy.get('copy_last_ssim_moving'))} | 0 (truth {copy['action_sensitivity_truth'] or float('nan'):.4f}) | – |"
         if copy
         else ""
     )
@@ -134,8 +146,9 @@ def tables(store: Store, name: str) -> str:
         f"Runs {', '.join(f'`{r["id"]}`' for r in sweep)}.",
         "",
         "| model | training | K | steps × batch | steps in all | val MSE (teacher forced) "
-        "| rollout PSNR, dB (vs copy) | rollout SSIM (vs copy) | action sensitivity | step peak, estimated (MB) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| rollout PSNR, dB (vs copy) | rollout SSIM (vs copy) | SSIM, moving pixels (vs copy) "
+        "| action sensitivity | step peak, estimated (MB) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
         baseline,
         *models,
     ]

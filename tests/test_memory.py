@@ -13,6 +13,7 @@ from torch import nn
 from torch._subclasses.fake_tensor import FakeTensorMode
 
 from ghvae.config import load_model_config
+from ghvae.precision import autocast_dtype
 from ghvae.train import StageConfig, train_stage
 from ghvae_cli.main import main
 from profiling.report import PAPER_SAVED_PCT, build_rows, saved_pct
@@ -230,8 +231,11 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
         assert row["measured_growth_gb"] > 0 and row["estimate_growth_gb"] > 0
         print(row["estimate_over_measured"])
     stage_two = load_model_config("tiny", num_modules=2)
-    conditions = Conditions(
-        batch_size=3, context=synthetic_data["context"], horizon=synthetic_data["horizon"]
+    conditions = Conditions(  # the precision the stage trained in: bf16 autocast where this CPU has it
+        batch_size=3,
+        context=synthetic_data["context"],
+        horizon=synthetic_data["horizon"],
+        autocast=autocast_dtype("cpu"),
     )
     assert rows[1]["estimate_gb"] == profile_step(stage_two, "greedy", conditions).peak_bytes / 1e9
     assert main(["memory", str(run)]) == 0

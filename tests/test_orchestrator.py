@@ -64,13 +64,15 @@ def write_plan(tmp: Path, name: str, /, **changes) -> Path:
 def ghvae(
     *args: str, check: bool = True, timeout: float = 300, env: dict | None = None
 ) -> subprocess.CompletedProcess:
+    # fp32 in every job: runs are compared weight for weight, and bf16 autocast (on hosts that have it)
+    # rounds the frozen encoder's features differently with and without the feature cache
     done = subprocess.run(
         [sys.executable, "-m", "ghvae_cli.main", *args],
         cwd=REPO,
         capture_output=True,
         text=True,
         timeout=timeout,
-        env=env,
+        env={**(env if env is not None else os.environ), "GHVAE_PRECISION": "fp32"},
     )
     if check:
         assert done.returncode == 0, done.stderr[-4000:]
@@ -281,7 +283,13 @@ def test_the_ray_backend_runs_the_same_plan_with_the_same_result(local_run, tmp_
     ray_bin = Path(sys.executable).parent / "ray"
     port = 6390
     # Ray 2.61 authenticates every cluster with a token: the head and our driver share a fresh one.
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
+    # The head's workers run the jobs: fp32 there too, as in every job `ghvae()` submits.
+    env = {
+        **os.environ,
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_AUTH_TOKEN": secrets.token_hex(16),
+        "GHVAE_PRECISION": "fp32",
+    }
     start = [
         str(ray_bin),
         "start",
