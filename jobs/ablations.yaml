@@ -10,6 +10,8 @@
 #   paper:    K = 1 for 900 steps with the paper's settings (output: direct, actions in the prior only,
 #             beta 1e-4): what the demo preset's deviations are measured against
 # Video metrics only (every stage, beside copy-last-frame): planning is judged by jobs/tabletop.yaml.
+# Measured: all six members in 89 min of wall clock on 2 CPU cores (bf16 autocast) after `make demo`,
+# with other work beside it; the tables and findings are in docs/ablations.md.
 name: ablations
 seed: 0
 dataset:
