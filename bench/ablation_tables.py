@@ -4,8 +4,9 @@
 
 Reads the newest sweep of that plan name from the run store: every trained model's validation terms and
 rollout metrics (best of N samples, mean ± standard error over held-out windows; SSIM also on the pixels
-that see motion, where the evaluation measured it) beside copy-last-frame on the same windows, its action sensitivity, its total training steps, each stage's estimated peak
-memory, and the planning results (success ± standard error over trials). Prints Markdown.
+that see motion, where the evaluation measured it) beside copy-last-frame on the same windows, its action
+sensitivity, its total training steps, each stage's estimated peak memory, and the planning results
+(success ± standard error over trials). Prints Markdown.
 """
 
 from __future__ import annotations
@@ -69,15 +70,14 @@ MEMBER_ORDER = [
 ]
 
 
-def _num(value: float | None) -> str:
-    return f"{value:.3f}" if value is not None else "–"
-
-
-def _moving(video: dict[str, Any]) -> str:
-    """SSIM on the pixels that see motion (docs/evaluation.md), where the evaluation measured it."""
-    if video.get("ssim_moving") is None:
+def _moving(video: dict[str, Any], key: str = "ssim_moving") -> str:
+    """SSIM on the pixels that see motion (docs/evaluation.md), a model's beside copy's, where the
+    evaluation measured it; `key="copy_last_ssim_moving"` gives copy's alone."""
+    if video.get(key) is None:
         return "–"
-    return f"{video['ssim_moving']:.3f} ({video['ssim_moving'] - video['copy_last_ssim_moving']:+.3f})"
+    if key == "copy_last_ssim_moving":
+        return f"{video[key]:.3f}"
+    return f"{video[key]:.3f} ({video[key] - video['copy_last_ssim_moving']:+.3f})"
 
 
 def _steps_before(job: dict[str, Any], jobs: dict[str, dict[str, Any]]) -> int:
@@ -138,7 +138,7 @@ def tables(store: Store, name: str) -> str:
     baseline = (
         f"| copy last frame (no model) | – | – | – | – | – | {copy['copy_last_psnr']:.2f} ± "
         f"{copy['copy_last_psnr_stderr']:.2f} | {copy['copy_last_ssim']:.3f} ± {copy['copy_last_ssim_stderr']:.3f} "
-        f"| {_num(copy.get('copy_last_ssim_moving'))} | 0 (truth {copy['action_sensitivity_truth'] or float('nan'):.4f}) | – |"
+        f"| {_moving(copy, 'copy_last_ssim_moving')} | 0 (truth {copy['action_sensitivity_truth'] or float('nan'):.4f}) | – |"
         if copy
         else ""
     )

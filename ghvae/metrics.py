@@ -97,13 +97,18 @@ def moving_pixels(
     return seen[:, pad : seen.shape[1] - pad, pad : seen.shape[2] - pad].numpy()
 
 
-def region_ssim(
-    frames: torch.Tensor, truth: torch.Tensor, moving: np.ndarray
-) -> tuple[float | None, float | None]:
-    """Mean SSIM of frames [T, 3, H, W] against truth over the `moving` pixels [T, H', W'] and over the
-    others, pooled over the horizon; None for a region without pixels."""
-    maps = np.stack([ssim_map(frames[t], truth[t]) for t in range(truth.shape[0])])
+def region_means(maps: np.ndarray, moving: np.ndarray) -> tuple[float | None, float | None]:
+    """Mean of SSIM maps [T, H', W'] over the `moving` pixels and over the others, pooled over the
+    horizon; None for a region without pixels."""
     return tuple(float(maps[mask].mean()) if mask.any() else None for mask in (moving, ~moving))
+
+
+def _check_aligned(samples: torch.Tensor, truth: torch.Tensor) -> None:
+    if samples.shape[1:] != truth.shape:
+        raise GhvaeError(
+            f"samples {list(samples.shape)} and ground truth {list(truth.shape)} do not line up: expected "
+            "samples [S, T, 3, H, W] against truth [T, 3, H, W]"
+        )
 
 
 def frame_scores(samples: torch.Tensor, truth: torch.Tensor, metric: str = "psnr") -> np.ndarray:
@@ -111,21 +116,28 @@ def frame_scores(samples: torch.Tensor, truth: torch.Tensor, metric: str = "psnr
     fn = {"psnr": psnr, "ssim": ssim}.get(metric)
     if fn is None:
         raise GhvaeError(f"unknown frame metric {metric!r}; choose psnr or ssim")
-    if samples.shape[1:] != truth.shape:
-        raise GhvaeError(
-            f"samples {list(samples.shape)} and ground truth {list(truth.shape)} do not line up: expected "
-            "samples [S, T, 3, H, W] against truth [T, 3, H, W]"
-        )
+    _check_aligned(samples, truth)
     return np.array(
         [[fn(samples[s, t], truth[t]) for t in range(truth.shape[0])] for s in range(samples.shape[0])]
     )
 
 
-def best_of_samples(scores: np.ndarray, higher_is_better: bool = True) -> tuple[float, np.ndarray]:
-    """SVG-style best of N: the sample with the best mean over time; returns (its mean, its per-frame row)."""
+def ssim_maps(samples: torch.Tensor, truth: torch.Tensor) -> np.ndarray:
+    """samples [S, T, 3, H, W], truth [T, 3, H, W] -> SSIM maps [S, T, H', W'], whose means are `ssim`."""
+    _check_aligned(samples, truth)
+    return np.array([[ssim_map(sample[t], truth[t]) for t in range(truth.shape[0])] for sample in samples])
+
+
+def best_sample(scores: np.ndarray, higher_is_better: bool = True) -> int:
+    """SVG-style best of N: the index of the sample [S, T] with the best mean over time."""
     means = scores.mean(axis=1)
-    best = int(np.argmax(means) if higher_is_better else np.argmin(means))
-    return float(means[best]), scores[best]
+    return int(np.argmax(means) if higher_is_better else np.argmin(means))
+
+
+def best_of_samples(scores: np.ndarray, higher_is_better: bool = True) -> tuple[float, np.ndarray]:
+    """The best sample's (mean over time, per-frame row) of scores [S, T]."""
+    best = best_sample(scores, higher_is_better)
+    return float(scores[best].mean()), scores[best]
 
 
 def mean_and_stderr(values: Sequence[float]) -> tuple[float, float]:

@@ -85,9 +85,6 @@ class Replayer:
 
 
 # -- scores ------------------------------------------------------------------------------------------
-REGION_KEYS = ("ssim_moving", "ssim_static", "copy_last_ssim_moving", "copy_last_ssim_static")
-
-
 @dataclass
 class Scores:
     """Per-window results of one scored quantity: the window's mean and its per-step row."""
@@ -121,29 +118,30 @@ class VideoScores:
     counterfactual_copy_psnr: list[float] = field(default_factory=list)
     lpips: list[float] = field(default_factory=list)
     moving_share: list[float] = field(default_factory=list)
-    regions: dict[str, list[float]] = field(default_factory=dict)
+    ssim_moving: list[float] = field(default_factory=list)
+    ssim_static: list[float] = field(default_factory=list)
+    copy_last_ssim_moving: list[float] = field(default_factory=list)
+    copy_last_ssim_static: list[float] = field(default_factory=list)
 
     def score_window(self, samples: torch.Tensor, truth: torch.Tensor, last_context: torch.Tensor) -> None:
+        """Best of N PSNR and SSIM, the model's and copy's. SSIM also split into the pixels that see
+        motion after the context (the arm, pushed objects) and the rest, for the sample whose
+        whole-frame SSIM is best: whole-frame SSIM mixes how well a model draws the arm with how much
+        of the static background, where copying is exact, it damages."""
         copied = last_context.expand_as(truth)[None]
-        for name in ("psnr", "ssim"):
-            getattr(self, name).add(*best_of(samples, truth, name))
-            getattr(self, f"copy_last_{name}").add(*best_of(copied, truth, name))
-        self._score_regions(samples, copied, truth, last_context)
-
-    def _score_regions(
-        self, samples: torch.Tensor, copied: torch.Tensor, truth: torch.Tensor, last_context: torch.Tensor
-    ) -> None:
-        """SSIM split into the pixels that see motion after the context (the arm, pushed objects) and
-        the rest, for the sample whose whole-frame SSIM is best: whole-frame SSIM mixes how well a model
-        draws the arm with how much of the static background it damages, where copying is exact."""
+        self.psnr.add(*best_of(samples, truth, "psnr"))
+        self.copy_last_psnr.add(*best_of(copied, truth, "psnr"))
         moving = metrics.moving_pixels(truth, last_context)
         self.moving_share.append(float(moving.mean()))
-        best = int(np.argmax(metrics.frame_scores(samples, truth, "ssim").mean(1)))
-        for prefix, frames in (("", samples[best]), ("copy_last_", copied[0])):
-            parts = metrics.region_ssim(frames, truth, moving)
+        for prefix, frames in (("", samples), ("copy_last_", copied)):
+            maps = metrics.ssim_maps(frames, truth)  # [S, T, H', W']
+            scores = maps.mean(axis=(2, 3))
+            best = metrics.best_sample(scores)
+            getattr(self, f"{prefix}ssim").add(float(scores[best].mean()), scores[best])
+            parts = metrics.region_means(maps[best], moving)
             for region, value in zip(("moving", "static"), parts, strict=True):
                 if value is not None:
-                    self.regions.setdefault(f"{prefix}ssim_{region}", []).append(value)
+                    getattr(self, f"{prefix}ssim_{region}").append(value)
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -156,7 +154,10 @@ class VideoScores:
             ("counterfactual_copy_last_psnr", self.counterfactual_copy_psnr),
             ("lpips", self.lpips),
             ("moving_share", self.moving_share),
-            *[(name, self.regions.get(name, [])) for name in REGION_KEYS],
+            ("ssim_moving", self.ssim_moving),
+            ("ssim_static", self.ssim_static),
+            ("copy_last_ssim_moving", self.copy_last_ssim_moving),
+            ("copy_last_ssim_static", self.copy_last_ssim_static),
         )
         for name, values in pairs:
             mean, stderr = metrics.mean_and_stderr(values) if values else (None, None)

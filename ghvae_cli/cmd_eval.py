@@ -373,7 +373,7 @@ def video_summary(r: dict[str, Any]) -> str:
     ]
     if r.get("ssim_moving") is not None:
         lines.append(
-            f"SSIM where the truth changes after the context ({r['moving_share']:.1%} of pixels): "
+            f"SSIM on pixels whose 7x7 window sees motion ({r['moving_share']:.1%} of them): "
             f"{r['ssim_moving']:.3f} (copy {r['copy_last_ssim_moving']:.3f}); elsewhere "
             f"{r['ssim_static']:.3f} (copy {r['copy_last_ssim_static']:.3f})"
         )

@@ -92,8 +92,8 @@ def stages_section(jobs: list[dict[str, Any]], videos: dict[str, Any], run_dir: 
         "from the context frames (best of N samples, per-frame PSNR capped at 40 dB) beside copying the "
         "last context frame on the same windows. Action sensitivity: the mean absolute pixel change of the "
         "rollout when the window's actions are swapped for another window's (same noise); `truth` is the "
-        "same change in the simulator's replay of both. SSIM, moving pixels: over the pixels where the "
-        "truth differs from the last context frame (the arm, pushed objects). Pictures: top row ground truth, below the samples.",
+        "same change in the simulator's replay of both. SSIM, moving pixels: over the pixels whose 7×7 "
+        "window sees the truth change after the context (the arm, pushed objects). Pictures: top row ground truth, below the samples.",
         "",
     ]
     rows, pictures, copy = [], [], None

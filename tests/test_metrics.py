@@ -190,11 +190,15 @@ def test_copy_last_frame_baseline_matches_a_hand_computed_case(tiny_checkpoint: 
 
 
 def test_ssim_map_averages_to_ssim_and_moving_pixels_mark_what_changed() -> None:
+    from skimage.metrics import structural_similarity
+
     rng = np.random.default_rng(0)
     truth = torch.from_numpy(rng.uniform(0, 1, (2, 3, 20, 20)).astype(np.float32))
     reference = truth[0].clone()
     guess = (truth + 0.05 * torch.from_numpy(rng.standard_normal(truth.shape).astype(np.float32))).clamp(0, 1)
-    assert metrics.ssim_map(guess[1], truth[1]).mean() == pytest.approx(metrics.ssim(guess[1], truth[1]))
+    hwc = lambda x: x.permute(1, 2, 0).double().numpy()  # noqa: E731
+    skimage_ssim = structural_similarity(hwc(truth[1]), hwc(guess[1]), data_range=1.0, channel_axis=-1)
+    assert metrics.ssim_map(guess[1], truth[1]).mean() == pytest.approx(skimage_ssim)
     truth[1] = reference  # the frame after: the same, but a square changes; a 1/255 flicker does not count
     truth[1, :, 5:9, 5:9] = 1 - truth[1, :, 5:9, 5:9]
     truth[1, :, 12:, 12:] += 1 / 255
@@ -205,12 +209,13 @@ def test_ssim_map_averages_to_ssim_and_moving_pixels_mark_what_changed() -> None
     expected[0:9, 0:9] = True
     assert not moving[0].any() and (moving[1] == expected).all()
     copied = reference.expand_as(truth)
-    moving_ssim, static_ssim = metrics.region_ssim(copied, truth, moving)
+    maps = metrics.ssim_maps(copied[None], truth)[0]
+    moving_ssim, static_ssim = metrics.region_means(maps, moving)
     assert moving_ssim < 0.9 and static_ssim == pytest.approx(1.0, abs=1e-3)  # the flicker costs nothing
     share = moving.mean()
     whole = np.mean([metrics.ssim(copied[t], truth[t]) for t in range(2)])
     assert share * moving_ssim + (1 - share) * static_ssim == pytest.approx(whole)
-    assert metrics.region_ssim(truth, truth, np.zeros_like(moving)) == (None, pytest.approx(1.0))
+    assert metrics.region_means(maps, np.zeros_like(moving)) == (None, pytest.approx(whole))
 
 
 def test_action_sensitivity_is_zero_for_identical_actions_and_positive_for_a_model_that_uses_them() -> None:
