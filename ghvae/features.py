@@ -23,6 +23,7 @@ from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
 from ghvae.fileio import atomic_directory, sha256_file
 from ghvae.model import GHVAE
+from ghvae.precision import autocast, precision_name
 from ghvae.progress import StepProgress
 
 FORMAT = "ghvae-features/1"
@@ -50,8 +51,15 @@ def encoder_fingerprint(checkpoint: Path, levels: int) -> str:
     return digest.hexdigest()
 
 
-def cache_key(checkpoint: Path, levels: int, dataset_fingerprint: str, dtype: str) -> str:
-    material = f"{FORMAT}|{encoder_fingerprint(checkpoint, levels)}|{dataset_fingerprint}|{levels}|{dtype}"
+def cache_key(
+    checkpoint: Path, levels: int, dataset_fingerprint: str, dtype: str, device: str = "cpu"
+) -> str:
+    """Also keyed by the precision the encoders compute in on `device`: the cache must hold what an
+    uncached stage and prediction compute there (bf16 autocast on hosts that have it), not more."""
+    material = (
+        f"{FORMAT}|{encoder_fingerprint(checkpoint, levels)}|{dataset_fingerprint}|{levels}|{dtype}"
+        f"|{precision_name(device)}"
+    )
     return hashlib.sha256(material.encode()).hexdigest()[:24]
 
 
@@ -151,7 +159,7 @@ def build_feature_cache(
     with torch.no_grad():
         probe = model.encode(torch.zeros(1, *frames.shape[1:], device=device), levels)
         shapes = [[len(frames), *h.shape[1:]] for h in probe]
-    key = cache_key(checkpoint, levels, dataset_fingerprint, dtype)
+    key = cache_key(checkpoint, levels, dataset_fingerprint, dtype, device)
 
     def write(tmp: Path) -> None:
         arrays = [
@@ -159,7 +167,7 @@ def build_feature_cache(
             for j, shape in enumerate(shapes, start=1)
         ]
         progress = StepProgress(len(frames), 0, f"caching features of encoders 1..{levels}")
-        with torch.no_grad():
+        with torch.no_grad(), autocast(device):
             for start in range(0, len(frames), batch_size):
                 batch = torch.from_numpy(np.ascontiguousarray(frames[start : start + batch_size])).to(device)
                 for array, h in zip(arrays, model.encode(batch.float() / 255.0, levels), strict=True):
@@ -182,6 +190,7 @@ def build_feature_cache(
             "key": key,
             "levels": levels,
             "dtype": dtype,
+            "precision": precision_name(device),
             "num_frames": len(frames),
             "dataset_fingerprint": dataset_fingerprint,
             "encoder_fingerprint": encoder_fingerprint(checkpoint, levels),

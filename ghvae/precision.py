@@ -30,6 +30,12 @@ def autocast_dtype(device: torch.device | str) -> torch.dtype | None:
     return None
 
 
+def precision_name(device: torch.device | str) -> str:
+    """'bfloat16' or 'fp32': what `device` computes in, as recorded in results and cache keys."""
+    dtype = autocast_dtype(device)
+    return str(dtype).removeprefix("torch.") if dtype else "fp32"
+
+
 def _cpu_has_bf16() -> bool:
     try:
         return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())

@@ -64,15 +64,13 @@ def write_plan(tmp: Path, name: str, /, **changes) -> Path:
 def ghvae(
     *args: str, check: bool = True, timeout: float = 300, env: dict | None = None
 ) -> subprocess.CompletedProcess:
-    # fp32 in every job: runs are compared weight for weight, and bf16 autocast (on hosts that have it)
-    # rounds the frozen encoder's features differently with and without the feature cache
     done = subprocess.run(
         [sys.executable, "-m", "ghvae_cli.main", *args],
         cwd=REPO,
         capture_output=True,
         text=True,
         timeout=timeout,
-        env={**(env if env is not None else os.environ), "GHVAE_PRECISION": "fp32"},
+        env=env,
     )
     if check:
         assert done.returncode == 0, done.stderr[-4000:]
@@ -246,6 +244,51 @@ def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_f
     )
 
 
+def test_feature_cache_holds_what_the_encoders_compute_in_the_hosts_precision(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stage on the cache must see the features an uncached stage and prediction compute: under bf16
+    autocast where the host has it (forced here, so the check runs on any CPU)."""
+    from ghvae import precision
+    from ghvae.checkpoint import load_model
+    from ghvae.config import load_model_config
+    from ghvae.features import cache_key
+    from ghvae.train import StageConfig, train_stage
+
+    data = {
+        "kind": "synthetic",
+        "episodes": 4,
+        "episode_length": 6,
+        "resolution": 32,
+        "context": 2,
+        "horizon": 3,
+    }
+    model_config = load_model_config("tiny", num_modules=1).to_dict()
+    first = train_stage(StageConfig(output=str(tmp_path / "s1"), model=model_config, data=data, steps=2))
+    checkpoint = Path(first["model"])
+    dataset = SyntheticShapes(**{k: v for k, v in data.items() if k != "kind"}, split="all")
+    frames = dataset.frames_array()[:8]
+    monkeypatch.setattr(precision, "_cpu_has_bf16", lambda: True)
+    monkeypatch.delenv(precision.ENV, raising=False)
+    bf16 = build_feature_cache(
+        checkpoint, frames, 1, tmp_path / "bf16", dataset_fingerprint="d", dtype="float32"
+    )
+    model, _ = load_model(checkpoint)
+    with torch.no_grad(), precision.autocast("cpu"):
+        expected = model.encode(torch.from_numpy(frames).float() / 255.0, 1)[0].float()
+    assert bf16.manifest["precision"] == "bfloat16"
+    assert torch.equal(bf16.gather(torch.arange(8)[None])[0][0], expected)
+    monkeypatch.setenv(precision.ENV, "fp32")
+    fp32 = build_feature_cache(
+        checkpoint, frames, 1, tmp_path / "fp32", dataset_fingerprint="d", dtype="float32"
+    )
+    assert fp32.manifest["precision"] == "fp32" and fp32.manifest["key"] == cache_key(
+        checkpoint, 1, "d", "float32"
+    )
+    assert fp32.manifest["key"] != bf16.manifest["key"]
+    assert not torch.equal(fp32.gather(torch.arange(8)[None])[0][0], expected)
+
+
 def test_two_plans_submitted_at_once_both_finish_sharing_their_common_job(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     a = start_submit(write_plan(tmp_path, "a", model__modules=1, stages__steps=4), runs)
@@ -283,12 +326,10 @@ def test_the_ray_backend_runs_the_same_plan_with_the_same_result(local_run, tmp_
     ray_bin = Path(sys.executable).parent / "ray"
     port = 6390
     # Ray 2.61 authenticates every cluster with a token: the head and our driver share a fresh one.
-    # The head's workers run the jobs: fp32 there too, as in every job `ghvae()` submits.
     env = {
         **os.environ,
         "RAY_USAGE_STATS_ENABLED": "0",
         "RAY_AUTH_TOKEN": secrets.token_hex(16),
-        "GHVAE_PRECISION": "fp32",
     }
     start = [
         str(ray_bin),
