@@ -50,16 +50,11 @@ class FrameHead(nn.Module):
     - `warp`: the same convolutions also give a flow f (pixels), and x_t is moved along it before
       compositing, x_{t+1} = m * x_t(p + f) + (1 - m) * colours: a moved arm keeps its pixels.
     The mask starts near 1 and the flow at 0, so a new model copies its input frame.
-
-    With `flow_deadzone` d > 0, flows shorter than d pixels are snapped to 0 (gradients pass straight
-    through): a flow of a few hundredths of a pixel resamples the static background bilinearly, which
-    blurs its texture a little at every predicted step, and a rollout compounds it.
     """
 
-    def __init__(self, mode: str, features: int, channels: int, flow_deadzone: float = 0.0) -> None:
+    def __init__(self, mode: str, features: int, channels: int) -> None:
         super().__init__()
         self.mode = mode
-        self.flow_deadzone = flow_deadzone
         if mode == "direct":
             return
         self.flow_channels = 2 if mode == "warp" else 0
@@ -80,9 +75,6 @@ class FrameHead(nn.Module):
             return torch.sigmoid(y)
         y = self.net(torch.cat([y, frame], dim=1))
         flow, colours, mask = y.split([self.flow_channels, frame.shape[1], 1], dim=1)
-        if self.flow_channels and self.flow_deadzone:
-            snapped = flow * (flow.norm(dim=1, keepdim=True) >= self.flow_deadzone)
-            flow = flow + (snapped - flow).detach()
         source = warp(frame, flow) if self.flow_channels else frame
         mask = torch.sigmoid(mask)
         return mask * source + (1 - mask) * torch.sigmoid(colours)
@@ -122,7 +114,7 @@ class Decoder(nn.Module):
             nn.ConvTranspose2d(width, up, 4, stride=2, padding=1),
         )
         self.out: nn.Module = (
-            FrameHead(config.output, up, out_channels, config.flow_deadzone)
+            FrameHead(config.output, up, out_channels)
             if is_bottom
             else nn.Sequential(norm(out_channels, groups), nn.SiLU())
         )

@@ -202,27 +202,6 @@ def test_warp_moves_pixels_by_the_flow_and_zero_flow_is_the_identity() -> None:
     assert torch.allclose(warp(frame, flow)[..., 2:, :-1], frame[..., :-2, 1:], atol=1e-6)
 
 
-def test_flows_inside_the_deadzone_leave_the_frame_unmoved_and_still_get_gradients() -> None:
-    from ghvae.model import FrameHead
-
-    head = FrameHead("warp", 4, 3, flow_deadzone=0.2)
-    with torch.no_grad():
-        last = head.net[-1]
-        last.weight.zero_()
-        last.bias.zero_()
-        last.bias[-1].fill_(30.0)  # mask 1: the output is the warped frame alone
-        last.bias[0].fill_(0.15)  # 0.15 px to the right: inside the deadzone
-    frame = torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(0))
-    features = torch.zeros(1, 4, 8, 8)
-    out = head(features, frame)
-    assert torch.equal(out, frame)
-    out.square().sum().backward()  # straight through: the flow's bias learns though the flow was snapped
-    assert last.bias.grad[0] != 0
-    with torch.no_grad():
-        last.bias[0].fill_(0.25)  # outside it: moved
-    assert not torch.allclose(head(features, frame), frame, atol=1e-3)
-
-
 @pytest.mark.parametrize("output", ["composite", "warp"])
 def test_a_new_model_with_a_pixel_path_starts_by_copying_its_input(output: str) -> None:
     frames, actions = make_batch(batch=1, length=4)

@@ -1,8 +1,7 @@
 # 64x64 frames; a stage trains usefully on 2 CPU cores in minutes. The priors of the lower modules
 # (ConvLSTMs at 32x32 and 16x16) dominate a stage's cost, so they are kept narrow.
-# Four deviations from the paper, each measured (docs/model.md, "Training recipe"): the bottom decoder warps
-# and composites x_t at full resolution (output: warp; the paper re-synthesises every pixel), flows under
-# 0.2 px are snapped to 0 (flow_deadzone: a static background stays exact over a rollout), actions
+# Three deviations from the paper, each measured (docs/model.md, "Training recipe"): the bottom decoder warps
+# and composites x_t at full resolution (output: warp; the paper re-synthesises every pixel), actions
 # also enter every decoder (decoder_actions, the general form of appendix C), and beta = 1e-5 for
 # latents of 4x32x32 values. The paper's settings: overrides {output: direct, decoder_actions: false,
 # beta: 1.0e-4}.
@@ -11,7 +10,6 @@ resolution: 64
 action_dim: 4
 groups: 8
 output: warp
-flow_deadzone: 0.2
 decoder_actions: true
 beta: 1.0e-5
 modules:
