@@ -69,7 +69,6 @@ class ModelConfig:
     decoder_actions: bool = False  # a_t also enters every decoder: p(x_{t+1} | x_t, a_t, z) (appendix C)
     prior_state: bool = False  # the top-down projection also reads the prior's recurrent state (see model)
     output: str = "direct"  # the bottom decoder's frame: "direct", "composite" or "warp" (model.FrameHead)
-    action_flow: bool = False  # warp: the flow also has a term linear in a_t, J(p) a_t (model.FrameHead)
     groups: int = 8  # GroupNorm groups (batch-size independent, so batch 1 behaves like batch 32)
     svg: SVGConfig | None = None  # kind: svg only; None: SVGConfig's defaults
 
@@ -109,8 +108,6 @@ class ModelConfig:
             raise GhvaeError(f"model.prior must be 'learned' or 'uniform', got {self.prior!r}")
         if self.output not in OUTPUTS:
             raise GhvaeError(f"model.output must be one of {', '.join(OUTPUTS)}, got {self.output!r}")
-        if self.action_flow and (self.output != "warp" or self.action_dim == 0):
-            raise GhvaeError("model.action_flow needs output: warp and actions (action_dim > 0)")
         if self.likelihood not in ("gaussian", "laplace"):
             raise GhvaeError(f"model.likelihood must be 'gaussian' or 'laplace', got {self.likelihood!r}")
         if self.action_dim < 0:

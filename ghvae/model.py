@@ -49,20 +49,15 @@ class FrameHead(nn.Module):
       mask, x_{t+1} = m * x_t + (1 - m) * colours: unchanged pixels are copied.
     - `warp`: the same convolutions also give a flow f (pixels), and x_t is moved along it before
       compositing, x_{t+1} = m * x_t(p + f) + (1 - m) * colours: a moved arm keeps its pixels.
-    - `warp` with `action_dim` A > 0 (config.action_flow): the flow gets a term linear in the action,
-      f(p) + J(p) a_t with a 2 x A matrix J per pixel. Where a_t moves the arm (and what it pushes) almost
-      linearly, J only has to say which pixels the action carries and how; the features alone would have
-      to form that product through their nonlinearities.
     The mask starts near 1 and the flow at 0, so a new model copies its input frame.
     """
 
-    def __init__(self, mode: str, features: int, channels: int, action_dim: int = 0) -> None:
+    def __init__(self, mode: str, features: int, channels: int) -> None:
         super().__init__()
         self.mode = mode
         if mode == "direct":
             return
-        self.action_dim = action_dim
-        self.flow_channels = 2 * (1 + action_dim) if mode == "warp" else 0
+        self.flow_channels = 2 if mode == "warp" else 0
         self.net = nn.Sequential(
             nn.SiLU(),
             nn.Conv2d(features + channels, features, 3, padding=1),
@@ -75,19 +70,11 @@ class FrameHead(nn.Module):
             last.bias[: self.flow_channels].zero_()
             last.bias[-1].fill_(MASK_BIAS)
 
-    def forward(
-        self, y: torch.Tensor, frame: torch.Tensor, action: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def forward(self, y: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         if self.mode == "direct":
             return torch.sigmoid(y)
         y = self.net(torch.cat([y, frame], dim=1))
         flow, colours, mask = y.split([self.flow_channels, frame.shape[1], 1], dim=1)
-        if self.flow_channels and self.action_dim:
-            flow, jacobian = flow.split([2, 2 * self.action_dim], dim=1)
-            moved = jacobian.unflatten(1, (2, self.action_dim)) * action[:, None, :, None, None].to(
-                flow.dtype
-            )
-            flow = flow + moved.sum(2)
         source = warp(frame, flow) if self.flow_channels else frame
         mask = torch.sigmoid(mask)
         return mask * source + (1 - mask) * torch.sigmoid(colours)
@@ -127,7 +114,7 @@ class Decoder(nn.Module):
             nn.ConvTranspose2d(width, up, 4, stride=2, padding=1),
         )
         self.out: nn.Module = (
-            FrameHead(config.output, up, out_channels, config.action_dim if config.action_flow else 0)
+            FrameHead(config.output, up, out_channels)
             if is_bottom
             else nn.Sequential(norm(out_channels, groups), nn.SiLU())
         )
@@ -144,7 +131,7 @@ class Decoder(nn.Module):
         if self.action_dim:
             inputs.append(tile_action(action, skip.shape[-2], skip.shape[-1]))
         y = self.body(torch.cat(inputs, dim=1))
-        return self.out(y, frame, action) if self.is_bottom else self.out(y)
+        return self.out(y, frame) if self.is_bottom else self.out(y)
 
 
 class LatentHead(nn.Module):

@@ -164,8 +164,6 @@ def test_config_errors_name_the_field() -> None:
         load_model_config("tiny", num_modules=0)
     with pytest.raises(GhvaeError, match="model.prior"):
         load_model_config("tiny", {"prior": "flat"})
-    with pytest.raises(GhvaeError, match="action_flow needs output: warp"):
-        load_model_config("tiny", {"output": "composite", "action_flow": True})
     with pytest.raises(GhvaeError, match=r"modules\[0\]: unknown field"):
         from ghvae.config import ModelConfig
 
@@ -202,25 +200,6 @@ def test_warp_moves_pixels_by_the_flow_and_zero_flow_is_the_identity() -> None:
     assert torch.allclose(warp(frame, flow), frame, atol=1e-6)
     flow[:, 0], flow[:, 1] = 1.0, -2.0  # sample one pixel to the right and two up
     assert torch.allclose(warp(frame, flow)[..., 2:, :-1], frame[..., :-2, 1:], atol=1e-6)
-
-
-def test_an_action_flow_moves_pixels_by_its_jacobian_times_the_action() -> None:
-    from ghvae.model import FrameHead, warp
-
-    head = FrameHead("warp", 4, 3, action_dim=2)
-    frame = torch.rand(3, 3, 8, 8, generator=torch.Generator().manual_seed(0))
-    features = torch.randn(3, 4, 8, 8, generator=torch.Generator().manual_seed(1))
-    actions = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.5, -2.0]])
-    with torch.no_grad():
-        last = head.net[-1]
-        assert last.weight[:6].abs().sum() == 0 and last.bias[:6].abs().sum() == 0  # starts without flow
-        last.weight.zero_()
-        last.bias.zero_()
-        last.bias[-1].fill_(30.0)  # mask 1: the output is the warped frame alone
-        last.bias[2:6] = torch.tensor([1.0, 0.0, 0.0, 0.5])  # J = [[1, 0], [0, 0.5]] at every pixel
-    expected_flow = torch.stack([actions[:, 0], 0.5 * actions[:, 1]], 1)[:, :, None, None].expand(3, 2, 8, 8)
-    assert torch.allclose(head(features, frame, actions), warp(frame, expected_flow), atol=1e-6)
-    assert torch.allclose(head(features, frame, actions)[0], frame[0], atol=1e-6)  # no action, no motion
 
 
 @pytest.mark.parametrize("output", ["composite", "warp"])
