@@ -17,7 +17,7 @@ from torch.utils.checkpoint import checkpoint
 
 from ghvae.actions import ActionNormalization
 from ghvae.config import ModelConfig, ModuleSpec
-from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like
+from ghvae.distributions import Gaussian, reconstruction_nll, standard_normal_like, structural_dissimilarity
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 from ghvae.precision import predicts_in_autocast
 from ghvae.video_model import LossOutput, StepOptions
@@ -323,8 +323,9 @@ class GHVAE(nn.Module):
         features: list[torch.Tensor] | None = None,
         options: StepOptions = StepOptions(),
         rollout: bool = False,
+        ssim_weight: float = 0.0,
     ) -> LossOutput:
-        """Per-step ELBO summed over the horizon.
+        """Per-step ELBO summed over the horizon (plus `ssim_weight` x (1 - SSIM) of each predicted frame).
 
         frames [B, L, 3, H, W] in [0, 1]; actions [B, L-1, A] raw (a_t moves x_t to x_{t+1});
         features: cached h^1..h^m (m < K) of every frame, [B, L, C_j, H_j, W_j], instead of running
@@ -354,7 +355,10 @@ class GHVAE(nn.Module):
         target = frames[:, context:].flatten(0, 1)
         recon = reconstruction_nll(prediction, target, self.config.likelihood)
         kl = posterior.kl(prior)
-        per_sample = (recon + self.config.beta * kl).view(batch, horizon).sum(1)
+        per_step = recon + self.config.beta * kl
+        if ssim_weight:
+            per_step = per_step + ssim_weight * structural_dissimilarity(prediction, target)
+        per_sample = per_step.view(batch, horizon).sum(1)
         mse = (prediction.detach() - target).square().mean()
         return LossOutput(per_sample.mean(), recon.mean().detach(), kl.mean().detach(), mse)
 

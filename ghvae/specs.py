@@ -45,6 +45,7 @@ class TrainingSpec(Spec):
     options: dict[str, Any] = Field(default_factory=dict)  # ghvae.model.StepOptions fields
     rollout: bool = False  # train on the model's own rollouts (not in a greedy stage reading a feature cache)
     lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine: from lr to lr / 10 over the steps
+    ssim_weight: float = Field(0.0, ge=0)  # add this x (1 - SSIM) of each predicted frame to the loss
 
 
 class CollectSpec(Spec):

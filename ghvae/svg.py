@@ -13,7 +13,7 @@ from torch import nn
 
 from ghvae.actions import ActionNormalization
 from ghvae.config import ModelConfig, SVGConfig
-from ghvae.distributions import Gaussian, reconstruction_nll
+from ghvae.distributions import Gaussian, reconstruction_nll, structural_dissimilarity
 from ghvae.errors import GhvaeError
 from ghvae.layers import ConvLSTMCell, ResBlock, norm, tile_action
 from ghvae.precision import predicts_in_autocast
@@ -113,6 +113,7 @@ class SVGPrime(nn.Module):
         features: list[torch.Tensor] | None = None,
         options: StepOptions = StepOptions(),
         rollout: bool = False,
+        ssim_weight: float = 0.0,
     ) -> LossOutput:
         if features:
             raise ValueError("the SVG' baseline has no frozen encoders to cache")
@@ -124,7 +125,7 @@ class SVGPrime(nn.Module):
         skip = [s.unflatten(0, (batch, length))[:, context - 1] for s in skips]
         actions = self.actions(actions, batch, length - 1)
         post_state = prior_state = pred_state = None
-        recon, kl, mse = [], [], []
+        recon, kl, mse, structure = [], [], [], []
         for t in range(length - 1):
             a = tile_action(actions[:, t], hs.shape[-2], hs.shape[-1])
             post_in, prior_in = hs[:, t + 1], torch.cat([hs[:, t], a], 1)
@@ -144,9 +145,13 @@ class SVGPrime(nn.Module):
                 target = frames[:, t + 1]
                 recon.append(reconstruction_nll(prediction, target, self.config.likelihood))
                 kl.append(posterior.kl(prior))
+                if ssim_weight:
+                    structure.append(ssim_weight * structural_dissimilarity(prediction, target))
                 mse.append((prediction.detach() - target).square().flatten(1).mean(1))
         recon_t, kl_t = torch.stack(recon, 1), torch.stack(kl, 1)
         loss = (recon_t + self.config.beta * kl_t).sum(1).mean()
+        if structure:
+            loss = loss + torch.stack(structure, 1).sum(1).mean()
         return LossOutput(loss, recon_t.mean().detach(), kl_t.mean().detach(), torch.stack(mse).mean())
 
     @torch.no_grad()

@@ -158,6 +158,7 @@ def stage_step(
     world: World = World(),
     autocast_dtype: torch.dtype | None = None,
     rollout: bool = False,
+    ssim_weight: float = 0.0,
 ) -> dict[str, float]:
     """Forward, ELBO, backward, gradient average across ranks, clip, optimizer step."""
     frames = batch["frames"].to(world.device).float() / 255.0
@@ -167,7 +168,9 @@ def stage_step(
     with torch.autocast(
         world.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None
     ):
-        out = model.loss(frames, actions, context, features, options, rollout=rollout)
+        out = model.loss(
+            frames, actions, context, features, options, rollout=rollout, ssim_weight=ssim_weight
+        )
     if not all_true(bool(torch.isfinite(out.loss)), world):
         raise NonFiniteLossError(f"loss is {out.loss.item()} (NaN or infinite)")
     out.loss.backward()
@@ -334,6 +337,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
                         world=world,
                         autocast_dtype=autocast,
                         rollout=config.rollout,
+                        ssim_weight=config.ssim_weight,
                     )
             except NonFiniteLossError as error:
                 last = latest_step_checkpoint(output)

@@ -71,8 +71,10 @@ class VideoModel(Protocol):
         features: list[torch.Tensor] | None = None,
         options: StepOptions = StepOptions(),
         rollout: bool = False,
+        ssim_weight: float = 0.0,
     ) -> LossOutput:
-        """The ELBO of frames [B, L, 3, H, W] in [0, 1] given raw actions [B, L-1, A], scored after `context`."""
+        """The ELBO of frames [B, L, 3, H, W] in [0, 1] given raw actions [B, L-1, A], scored after `context`,
+        plus `ssim_weight` x (1 - SSIM) of every predicted frame (distributions.structural_dissimilarity)."""
         ...
 
     def predict(
