@@ -310,3 +310,23 @@ def test_simulator_truth_replays_windows_and_the_stored_video_is_near_lossless(t
     assert result["action_sensitivity_truth"] > 0.001  # other actions move the arm elsewhere
     assert result["action_sensitivity"] > 0 and result["counterfactual_psnr"] is not None
     assert result["counterfactual_copy_last_psnr"] > 10
+
+
+def test_the_ssim_loss_is_the_ssim_the_evaluation_reports_and_has_gradients() -> None:
+    from skimage.metrics import structural_similarity
+
+    from ghvae.distributions import structural_dissimilarity
+
+    rng = np.random.default_rng(1)
+    truth = torch.from_numpy(rng.uniform(0, 1, (2, 3, 16, 16)).astype(np.float32))
+    noise = torch.from_numpy(rng.standard_normal(truth.shape).astype(np.float32))
+    guess = (truth + 0.1 * noise).clamp(0, 1).requires_grad_()
+    hwc = lambda x: x.detach().permute(1, 2, 0).double().numpy()  # noqa: E731
+    loss = structural_dissimilarity(guess, truth)
+    for i in range(2):
+        expected = structural_similarity(hwc(truth[i]), hwc(guess[i]), data_range=1.0, channel_axis=-1)
+        assert 1 - loss[i].item() == pytest.approx(expected, abs=1e-5)
+    assert structural_dissimilarity(truth, truth).abs().max() < 1e-6
+    loss.sum().backward()
+    step = (guess - 0.5 * guess.grad).detach()  # a small step down the gradient raises SSIM
+    assert (structural_dissimilarity(step, truth) < loss.detach()).all()

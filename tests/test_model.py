@@ -140,13 +140,18 @@ def test_predict_rejects_actions_of_the_wrong_width() -> None:
         model.predict(frames[:, :2], torch.zeros(2, 3, 3))
 
 
-def test_svg_baseline_trains_and_predicts_through_the_same_interface() -> None:
+def svg_tiny() -> SVGPrime:
+    torch.manual_seed(0)
     config = dataclasses.replace(
         load_model_config("tiny", num_modules=1),
         kind="svg",
         svg={"downsamples": 2, "base_channels": 8, "lstm_channels": 16},
     )
-    model = SVGPrime(config)
+    return SVGPrime(config)
+
+
+def test_svg_baseline_trains_and_predicts_through_the_same_interface() -> None:
+    model = svg_tiny()
     frames, actions = make_batch()
     out = model.loss(frames, actions, 2)
     out.loss.backward()
@@ -231,3 +236,19 @@ def test_rollout_loss_continues_from_its_own_predictions() -> None:
         assert sum(p.grad.abs().sum() for p in module.encoder.parameters()) > 0, f"encoder {k}"
     with pytest.raises(ValueError, match="cached features"):
         model.loss(frames, actions, 2, features=[torch.zeros(2, 5, 8, 16, 16)], rollout=True)
+
+
+@pytest.mark.parametrize("kind", ["ghvae", "svg"])
+def test_an_ssim_weight_adds_the_predictions_structural_dissimilarity_to_the_loss(kind: str) -> None:
+    frames, actions = make_batch(length=5)
+    model = tiny(1, output="warp", decoder_actions=True) if kind == "ghvae" else svg_tiny()
+    model.set_stage(greedy=kind == "ghvae")
+
+    def loss(weight: float) -> torch.Tensor:
+        torch.manual_seed(3)  # the same posterior samples, so the same predictions
+        return model.loss(frames, actions, context=2, ssim_weight=weight).loss
+
+    extra = loss(1.0) - loss(0.0)
+    # three predicted frames, each (1 - SSIM) in (0, 1) against random targets
+    assert 0 < extra.item() < 3
+    assert torch.allclose(loss(2.0) - loss(0.0), 2 * extra, rtol=1e-4)
