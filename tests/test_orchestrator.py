@@ -194,6 +194,17 @@ def test_cancel_stops_at_a_checkpoint_and_resume_finishes(tmp_path: Path) -> Non
     assert jobs_of(runs, run_id)["prepare"]["started"] == jobs["prepare"]["started"]
 
 
+def first_stage(tmp_path: Path, **data: int) -> tuple[dict[str, Any], dict[str, Any], SyntheticShapes]:
+    """Stage 1 of the tiny model, two steps on synthetic data: (data spec, its result, the dataset)."""
+    from ghvae.config import load_model_config
+    from ghvae.train import StageConfig, train_stage
+
+    data = {"kind": "synthetic", "resolution": 32, "context": 2, **data}
+    model = load_model_config("tiny", num_modules=1).to_dict()
+    first = train_stage(StageConfig(output=str(tmp_path / "s1"), model=model, data=data, steps=2))
+    return data, first, SyntheticShapes(**{k: v for k, v in data.items() if k != "kind"}, split="all")
+
+
 def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_file_is_rebuilt(
     tmp_path: Path,
 ) -> None:
@@ -202,17 +213,8 @@ def test_feature_cache_is_invalidated_by_other_weights_or_data_and_a_truncated_f
     from ghvae.train import StageConfig, train_stage
     from ghvae_cli.jobs import cache
 
-    data = {
-        "kind": "synthetic",
-        "episodes": 8,
-        "episode_length": 8,
-        "resolution": 32,
-        "context": 2,
-        "horizon": 4,
-    }
+    data, first, dataset = first_stage(tmp_path, episodes=8, episode_length=8, horizon=4)
     model = load_model_config("tiny", num_modules=1).to_dict()
-    first = train_stage(StageConfig(output=str(tmp_path / "s1"), model=model, data=data, steps=2))
-    dataset = SyntheticShapes(**{k: v for k, v in data.items() if k != "kind"}, split="all")
     spec = CacheJob(checkpoint=first["model"], levels=1, data=data, dtype="float16")
     made = cache(spec, tmp_path / "job")
     assert made["reused"] is False and cache(spec, tmp_path / "job")["reused"] is True
@@ -251,22 +253,10 @@ def test_feature_cache_holds_what_the_encoders_compute_in_the_hosts_precision(
     autocast where the host has it (forced here, so the check runs on any CPU)."""
     from ghvae import precision
     from ghvae.checkpoint import load_model
-    from ghvae.config import load_model_config
     from ghvae.features import cache_key
-    from ghvae.train import StageConfig, train_stage
 
-    data = {
-        "kind": "synthetic",
-        "episodes": 4,
-        "episode_length": 6,
-        "resolution": 32,
-        "context": 2,
-        "horizon": 3,
-    }
-    model_config = load_model_config("tiny", num_modules=1).to_dict()
-    first = train_stage(StageConfig(output=str(tmp_path / "s1"), model=model_config, data=data, steps=2))
+    _, first, dataset = first_stage(tmp_path, episodes=4, episode_length=6, horizon=3)
     checkpoint = Path(first["model"])
-    dataset = SyntheticShapes(**{k: v for k, v in data.items() if k != "kind"}, split="all")
     frames = dataset.frames_array()[:8]
     monkeypatch.setattr(precision, "_cpu_has_bf16", lambda: True)
     monkeypatch.delenv(precision.ENV, raising=False)
