@@ -1,7 +1,7 @@
 # The main job: what `make demo` runs on a fresh machine (minutes on 2 CPU cores; docs/demo.md has the
 # measured time). Collect tabletop-push exploration data and goal tasks -> greedy stages K = 1, 2 (each
 # its own process, stage 2 on the frozen encoder's feature cache, teacher-forced as in the paper)
-# -> end-to-end fine-tuning on the model's own rollouts, with an SSIM term -> video metrics of every stage beside
+# -> end-to-end fine-tuning on the model's own rollouts -> video metrics of every stage beside
 # copy-last-frame -> planning with the model, the simulator oracle and random actions -> report.
 name: demo
 seed: 0
@@ -29,7 +29,6 @@ finetune:
   lr: 0.0003
   lr_schedule: cosine
   rollout: true          # the model learns to continue from its own frames (not in the paper)
-  ssim_weight: 0.2       # + 0.2 x (1 - SSIM) of each predicted frame (not in the paper; docs/model.md)
 evaluations:
   - {kind: video, samples: 3, windows: 32, per_stage: true}
   - kind: plan
