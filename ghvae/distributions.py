@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import nn
+
+from ghvae.metrics import structural_similarity_maps
 
 
 @dataclass
@@ -29,27 +30,13 @@ def standard_normal_like(x: torch.Tensor) -> Gaussian:
     return Gaussian(torch.zeros_like(x), torch.ones_like(x))
 
 
-SSIM_WINDOW = 7  # as the SSIM the evaluation reports (scikit-image's default): the loss and the score agree
-
-
 def structural_dissimilarity(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-sample 1 - SSIM of frames [N, 3, H, W] in [0, 1], differentiable, in float32.
+    """Per-sample 1 - SSIM of frames [N, 3, H, W] in [0, 1], the SSIM `ghvae eval video` reports.
 
-    The SSIM `ghvae eval video` reports (scikit-image's: a uniform 7x7 window, sample covariances,
-    the windows that fit inside the frame, channels averaged), so a stage can train on what it is
-    scored by. A squared error lets a blurred arm and a re-sampled floor texture cost little; SSIM
-    compares local structure, which both lose.
+    A squared error lets a blurred arm and a re-sampled floor texture cost little; SSIM compares local
+    structure, which both lose.
     """
-    x, y = prediction.float(), target.float()
-    pool = lambda v: nn.functional.avg_pool2d(v, SSIM_WINDOW, stride=1)  # noqa: E731  valid windows only
-    n = SSIM_WINDOW**2
-    mx, my = pool(x), pool(y)
-    vx = (pool(x * x) - mx * mx) * n / (n - 1)
-    vy = (pool(y * y) - my * my) * n / (n - 1)
-    vxy = (pool(x * y) - mx * my) * n / (n - 1)
-    c1, c2 = 0.01**2, 0.03**2
-    ssim = ((2 * mx * my + c1) * (2 * vxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
-    return 1 - ssim.flatten(1).mean(1)
+    return 1 - structural_similarity_maps(prediction.float(), target.float()).flatten(1).mean(1)
 
 
 def reconstruction_nll(prediction: torch.Tensor, target: torch.Tensor, likelihood: str) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Video-prediction metrics: PSNR and SSIM (scikit-image), LPIPS and FVD when their weights are local.
+"""Video-prediction metrics: PSNR and SSIM (scikit-image's definition, in torch), LPIPS and FVD when their weights are local.
 
 Nothing here downloads. LPIPS goes through the `lpips` package, whose AlexNet backbone torchvision loads
 from its hub cache; FVD uses the TorchScript I3D that the common PyTorch FVD implementations load
@@ -38,12 +38,15 @@ class Availability:
 
 
 # -- PSNR and SSIM ------------------------------------------------------------------------------------
-def _as_hwc(frame: torch.Tensor | np.ndarray) -> np.ndarray:
-    array = frame.detach().cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)
-    array = array.astype(np.float64)
-    if array.ndim != 3 or array.shape[0] != 3:
-        raise GhvaeError(f"a frame must be [3, H, W], got shape {list(array.shape)}")
-    return np.clip(array.transpose(1, 2, 0), 0.0, 1.0)
+def _as_frames(frames: torch.Tensor | np.ndarray, ndim: int = 3) -> torch.Tensor:
+    """Frames [..., 3, H, W] as float64 in [0, 1] on the CPU (scores are computed in double precision)."""
+    tensor = (
+        frames.detach().cpu() if isinstance(frames, torch.Tensor) else torch.from_numpy(np.asarray(frames))
+    )
+    if tensor.ndim != ndim or tensor.shape[-3] != 3:
+        what = "a frame must be [3, H, W]" if ndim == 3 else f"frames must be [{ndim - 3} dims..., 3, H, W]"
+        raise GhvaeError(f"{what}, got shape {list(tensor.shape)}")
+    return tensor.to(torch.float64).clamp(0.0, 1.0)
 
 
 def psnr(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:
@@ -53,8 +56,7 @@ def psnr(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarra
     cap is chosen, while a model's float output never does: one such frame lifted copy-last-frame's mean
     by 0.75 dB at a 100 dB cap. 40 dB is a level a model's near-exact frame also reaches.
     """
-    a, b = _as_hwc(prediction), _as_hwc(target)
-    mse = float(np.mean((a - b) ** 2))
+    mse = float((_as_frames(prediction) - _as_frames(target)).square().mean())
     return PSNR_CAP_DB if mse <= 10 ** (-PSNR_CAP_DB / 10) else float(-10 * np.log10(mse))
 
 
@@ -63,21 +65,32 @@ def _ssim_window(height: int, width: int) -> int:
     return min(7, *[s if s % 2 else s - 1 for s in (height, width)])
 
 
-def ssim_map(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> np.ndarray:
-    """Per-pixel SSIM [H', W'] of one frame [3, H, W] (scikit-image), channels averaged, without the
-    border scikit-image leaves out of its mean: its mean is `ssim`, so the means of its parts (the
-    pixels that move and the others) add up to it."""
-    from skimage.metrics import structural_similarity
+def structural_similarity_maps(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM [N, H', W'] of frames [N, C, H, W] in [0, 1], channels averaged: scikit-image's
+    SSIM (a uniform 7x7 window, sample covariances, data range 1), at the pixels whose window lies inside
+    the frame, the ones scikit-image averages. Differentiable, so the training loss can use the very
+    score the evaluation reports; computed in the inputs' dtype (float32 at least)."""
+    dtype = torch.promote_types(prediction.dtype, torch.float32)
+    x, y = prediction.to(dtype), target.to(dtype)
+    win = _ssim_window(*x.shape[-2:])
+    pool = lambda v: torch.nn.functional.avg_pool2d(v, win, stride=1)  # noqa: E731  windows inside only
+    unbiased = win * win / (win * win - 1)
+    mx, my = pool(x), pool(y)
+    vx, vy = (pool(x * x) - mx * mx) * unbiased, (pool(y * y) - my * my) * unbiased
+    vxy = (pool(x * y) - mx * my) * unbiased
+    c1, c2 = 0.01**2, 0.03**2
+    ssim = ((2 * mx * my + c1) * (2 * vxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return ssim.mean(1)
 
-    a, b = _as_hwc(prediction), _as_hwc(target)
-    win = _ssim_window(*a.shape[:2])
-    full = structural_similarity(b, a, data_range=1.0, channel_axis=-1, win_size=win, full=True)[1]
-    pad = (win - 1) // 2
-    return full[pad : full.shape[0] - pad, pad : full.shape[1] - pad].mean(-1)
+
+def ssim_map(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> np.ndarray:
+    """Per-pixel SSIM [H', W'] of one frame [3, H, W]: its mean is `ssim`, so the means of its parts (the
+    pixels that move and the others) add up to it."""
+    return structural_similarity_maps(_as_frames(prediction)[None], _as_frames(target)[None])[0].numpy()
 
 
 def ssim(prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray) -> float:
-    """SSIM of one frame [3, H, W] in [0, 1] (scikit-image, 7x7 window, channels averaged)."""
+    """SSIM of one frame [3, H, W] in [0, 1] (scikit-image's definition, 7x7 window, channels averaged)."""
     return float(ssim_map(prediction, target).mean())
 
 
@@ -125,7 +138,9 @@ def frame_scores(samples: torch.Tensor, truth: torch.Tensor, metric: str = "psnr
 def ssim_maps(samples: torch.Tensor, truth: torch.Tensor) -> np.ndarray:
     """samples [S, T, 3, H, W], truth [T, 3, H, W] -> SSIM maps [S, T, H', W'], whose means are `ssim`."""
     _check_aligned(samples, truth)
-    return np.array([[ssim_map(sample[t], truth[t]) for t in range(truth.shape[0])] for sample in samples])
+    samples, truth = _as_frames(samples, 5), _as_frames(truth, 4)
+    maps = structural_similarity_maps(samples.flatten(0, 1), truth.repeat(samples.shape[0], 1, 1, 1))
+    return maps.unflatten(0, samples.shape[:2]).numpy()
 
 
 def best_sample(scores: np.ndarray, higher_is_better: bool = True) -> int:
