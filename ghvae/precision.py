@@ -32,8 +32,12 @@ def autocast_dtype(device: torch.device | str) -> torch.dtype | None:
 
 def precision_name(device: torch.device | str) -> str:
     """'bfloat16' or 'fp32': what `device` computes in, as recorded in results and cache keys."""
-    dtype = autocast_dtype(device)
-    return str(dtype).removeprefix("torch.") if dtype else "fp32"
+    return dtype_name(autocast_dtype(device)) or "fp32"
+
+
+def dtype_name(dtype: torch.dtype | None) -> str | None:
+    """'bfloat16' for torch.bfloat16 (None for None): how results, keys and reports name a dtype."""
+    return None if dtype is None else str(dtype).removeprefix("torch.")
 
 
 def _cpu_has_bf16() -> bool:
@@ -45,9 +49,12 @@ def _cpu_has_bf16() -> bool:
 
 def autocast(device: torch.device | str) -> contextlib.AbstractContextManager:
     """The autocast context of `device`'s precision (a no-op in fp32)."""
-    dtype = autocast_dtype(device)
-    device = torch.device(device)
-    return torch.autocast(device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+    return autocast_with(device, autocast_dtype(device))
+
+
+def autocast_with(device: torch.device | str, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
+    """Autocast to `dtype` on `device`'s type, a no-op for None (fp32): a stage's step, or a profiled one."""
+    return torch.autocast(torch.device(device).type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
 
 
 def predicts_in_autocast(predict: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:

@@ -37,7 +37,7 @@ from ghvae.errors import GhvaeError, NonFiniteLossError
 from ghvae.features import FeatureCache
 from ghvae.fileio import atomic_write_json, atomic_write_text
 from ghvae.memory import StepPeak, peak_memory
-from ghvae.precision import autocast_dtype
+from ghvae.precision import autocast_dtype, autocast_with, dtype_name
 from ghvae.progress import StepProgress
 from ghvae.sources import open_dataset
 from ghvae.specs import TrainingSpec
@@ -165,9 +165,7 @@ def stage_step(
     actions = batch["actions"].to(world.device)
     features = [f.to(world.device) for f in batch["features"]] if batch.get("features") else None
     optimizer.zero_grad(set_to_none=True)  # before the forward: last step's gradients need not outlive it
-    with torch.autocast(
-        world.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None
-    ):
+    with autocast_with(world.device, autocast_dtype):
         out = model.loss(
             frames, actions, context, features, options, rollout=rollout, ssim_weight=ssim_weight
         )
@@ -385,7 +383,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
         **peak_memory(world.device),
         **step_peak.record(),
         "world_size": world.size,
-        "autocast": str(autocast).removeprefix("torch.") if autocast else None,
+        "autocast": dtype_name(autocast),
         "encoders_loaded": sorted({name.split("/")[0] for name in loaded if "/encoder." in name}),
         "feature_cache": config.feature_cache,
         "replicas_identical": replicas_identical(params, world),

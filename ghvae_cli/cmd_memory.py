@@ -136,6 +136,7 @@ def _conditions(args: argparse.Namespace, base: Any) -> Any:
 
 def _table_command(args: argparse.Namespace, started: float) -> int:
     from ghvae.config import load_model_config
+    from ghvae.precision import dtype_name
     from profiling.report import (
         build_rows,
         default_jobs,
@@ -177,7 +178,9 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
             "batch_size": conditions.batch_size,
             "context": conditions.context,
             "horizon": conditions.horizon,
-            "autocast": str(conditions.autocast).removeprefix("torch.") if conditions.autocast else None,
+            "autocast": dtype_name(conditions.autocast),
+            "rollout": conditions.rollout,
+            "ssim_weight": conditions.ssim_weight,
         }
         out = [{**row.to_dict(), **what, "config": configs[row.modules].to_dict()} for row in rows]
         print(json.dumps(out, indent=2))
@@ -217,6 +220,8 @@ def plan_target(path: Path) -> Any:
         batch_size=stage["batch_size"],
         context=stage["data"]["context"],
         horizon=stage["data"]["horizon"],
+        rollout=stage["rollout"],
+        ssim_weight=stage["ssim_weight"],
     )
     return PlanTarget(plan.model.preset, model, conditions, sweep_ignored=bool(raw.get("sweep")))
 

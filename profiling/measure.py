@@ -40,6 +40,7 @@ import torch
 
 from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
+from ghvae.precision import dtype_name
 from ghvae.video_model import StepOptions
 from profiling.step import Conditions, Variant
 
@@ -52,17 +53,13 @@ def _dtype(name: str | None) -> torch.dtype | None:
     return None if name is None else getattr(torch, name)
 
 
-def _dtype_name(dtype: torch.dtype | None) -> str | None:
-    return None if dtype is None else str(dtype).removeprefix("torch.")
-
-
 def encode_case(
     config: ModelConfig, variant: Variant, conditions: Conditions, threads: int
 ) -> dict[str, Any]:
     options = asdict(variant.options)
-    options["frozen_dtype"] = _dtype_name(variant.options.frozen_dtype)
+    options["frozen_dtype"] = dtype_name(variant.options.frozen_dtype)
     cond = asdict(conditions)
-    cond["autocast"] = _dtype_name(conditions.autocast)
+    cond["autocast"] = dtype_name(conditions.autocast)
     return {
         "config": config.to_dict(),
         "variant": {**asdict(variant), "options": options},
@@ -116,6 +113,8 @@ def measure_step(config: ModelConfig, variant: Variant, conditions: Conditions) 
             grad_clip=1.0,
             world=world,
             autocast_dtype=conditions.autocast,
+            rollout=conditions.rollout,
+            ssim_weight=conditions.ssim_weight,
         )
 
     step()

@@ -17,6 +17,7 @@ import torch
 
 from ghvae.config import ModelConfig
 from ghvae.errors import GhvaeError
+from ghvae.precision import dtype_name
 from profiling.measure import MMAP_THRESHOLD_BYTES
 from profiling.step import (
     PAPER_CONDITIONS,
@@ -344,13 +345,14 @@ def format_table(rows: list[Row], conditions: Conditions, title: str = "") -> st
     unit, scale = _unit(rows)
     digits = 2 if unit == "GB" else 0  # the paper's figures have 3 significant digits
     devices = sorted({p.device for r in rows for p in r.profiles.values()})
-    precision = (
-        f"autocast {str(conditions.autocast).removeprefix('torch.')}" if conditions.autocast else "fp32"
+    precision = f"autocast {dtype_name(conditions.autocast)}" if conditions.autocast else "fp32"
+    training = (", on its own rollouts" if conditions.rollout else "") + (
+        f", SSIM weight {conditions.ssim_weight:g}" if conditions.ssim_weight else ""
     )
     lines = [title] if title else []
     lines.append(
         f"peak memory of one training step in {unit} (10^{len(str(int(scale))) - 1} bytes): batch {conditions.batch_size}, "
-        f"horizon {conditions.horizon}, {conditions.context} context frames, {', '.join(devices)}, {precision}"
+        f"horizon {conditions.horizon}, {conditions.context} context frames{training}, {', '.join(devices)}, {precision}"
     )
     head = f"{'K':>2} {'params':>7} " + " ".join(f"{SHORT[n]:>8}" for n in names)
     head += f" {'saved%':>7} {'best%':>7} | {'paper e2e':>9} {'greedy':>6} {'saved%':>6}"

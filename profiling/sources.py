@@ -65,6 +65,8 @@ class StageRecord:
     options: StepOptions
     world_size: int
     autocast: torch.dtype | None  # the stage's autocast dtype (None: fp32)
+    rollout: bool  # trained on its own rollouts (a rollout step holds more than a teacher-forced one)
+    ssim_weight: float
 
 
 def _stage_options(options: dict[str, Any]) -> StepOptions:
@@ -121,6 +123,8 @@ def find_stages(run_dir: Path) -> list[StageRecord]:
                 options=_stage_options(spec.get("options") or {}),
                 world_size=int(result.get("world_size", 1)),
                 autocast=_recorded_autocast(result, stage_dir),
+                rollout=bool(spec.get("rollout", False)),
+                ssim_weight=float(spec.get("ssim_weight", 0.0)),
             )
         )
     if not records:
@@ -155,6 +159,8 @@ def estimate_stage(record: StageRecord, defaults: Conditions = PAPER_CONDITIONS)
         horizon=record.horizon or defaults.horizon,
         device="cuda" if cuda else "cpu",
         autocast=record.autocast,
+        rollout=record.rollout,
+        ssim_weight=record.ssim_weight,
     )
     variant = Variant(
         name=f"{record.mode}-stage-{record.stage}",

@@ -97,6 +97,8 @@ class Conditions:
     horizon: int = 10
     device: str = "cpu"  # the device whose training step is profiled ("cuda" is faked by `estimate`)
     autocast: torch.dtype | None = None  # what `ghvae.train` uses on CUDA is bfloat16; the paper's is fp32
+    rollout: bool = False  # the stage's training field: the model continues from its own frames
+    ssim_weight: float = 0.0  # the stage's training field: an SSIM term in the loss
 
     def validate(self) -> None:
         if self.batch_size < 1:
@@ -308,6 +310,8 @@ def _profile(
                     grad_clip=1.0,
                     world=world,
                     autocast_dtype=conditions.autocast,
+                    rollout=conditions.rollout,
+                    ssim_weight=conditions.ssim_weight,
                 )
             tracker.phase = "idle"
 

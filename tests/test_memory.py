@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from contextlib import ExitStack
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -198,13 +199,21 @@ def test_cli_reads_a_plan(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert rows[1]["greedy_gb"] == expected.peak_bytes / 1e9  # batch 2, horizon 3, 32x32 from the plan
 
 
+FINETUNE = {"rollout": True, "ssim_weight": 0.1}  # training fields a profiled step must follow
+
+
 def test_run_directory_sets_estimates_beside_measured_peaks(
     tmp_path: Path, synthetic_data: dict, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
     init = None
-    for k in (1, 2):
-        work = run / "work" / f"train-{k}"
+    # greedy stages 1 and 2, then end-to-end fine-tuning on the model's own rollouts with an SSIM term
+    for name, k, training in (
+        ("train-1", 1, {}),
+        ("train-2", 2, {}),
+        ("train-2-finetune", 2, {"mode": "e2e", **FINETUNE}),
+    ):
+        work = run / "work" / name
         config = StageConfig(
             output=str(work),
             model=load_model_config("tiny", num_modules=k).to_dict(),
@@ -214,6 +223,7 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
             batch_size=3,
             val_batches=1,
             device="cpu",
+            **training,
         )
         result = train_stage(config)
         init = result["model"]
@@ -223,7 +233,11 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
     (run / "work" / "prepare" / "result.json").write_text(json.dumps({"windows": 10}))  # not a stage
     assert main(["memory", str(run), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert [(r["mode"], r["modules"], r["batch_size"]) for r in rows] == [("greedy", 1, 3), ("greedy", 2, 3)]
+    assert [(r["mode"], r["modules"], r["batch_size"]) for r in rows] == [
+        ("greedy", 1, 3),
+        ("greedy", 2, 3),
+        ("e2e", 2, 3),
+    ]
     for row in rows:
         assert row["process_peak_source"] == "process_rss" and row["measured_source"] == "process_rss_anon"
         assert 0 < row["estimate_gb"] < row["process_peak_gb"]  # RSS holds the interpreter and libraries too
@@ -238,6 +252,10 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
         autocast=autocast_dtype("cpu"),
     )
     assert rows[1]["estimate_gb"] == profile_step(stage_two, "greedy", conditions).peak_bytes / 1e9
+    # the fine-tuning is estimated as it trained: a rollout step with its SSIM term, not a teacher-forced one
+    teacher_forced = profile_step(stage_two, "e2e", conditions).peak_bytes / 1e9
+    finetuned = profile_step(stage_two, "e2e", replace(conditions, **FINETUNE)).peak_bytes / 1e9
+    assert rows[2]["estimate_gb"] == finetuned > teacher_forced
     assert main(["memory", str(run)]) == 0
     assert "est/meas" in capsys.readouterr().out
 
