@@ -56,10 +56,11 @@ def cache_key(
 ) -> str:
     """Also keyed by the precision the encoders compute in on `device`: the cache must hold what an
     uncached stage and prediction compute there (bf16 autocast on hosts that have it), not more."""
-    material = (
-        f"{FORMAT}|{encoder_fingerprint(checkpoint, levels)}|{dataset_fingerprint}|{levels}|{dtype}"
-        f"|{precision_name(device)}"
-    )
+    return _key(encoder_fingerprint(checkpoint, levels), levels, dataset_fingerprint, dtype, device)
+
+
+def _key(encoders: str, levels: int, dataset_fingerprint: str, dtype: str, device: str) -> str:
+    material = f"{FORMAT}|{encoders}|{dataset_fingerprint}|{levels}|{dtype}|{precision_name(device)}"
     return hashlib.sha256(material.encode()).hexdigest()[:24]
 
 
@@ -159,7 +160,8 @@ def build_feature_cache(
     with torch.no_grad():
         probe = model.encode(torch.zeros(1, *frames.shape[1:], device=device), levels)
         shapes = [[len(frames), *h.shape[1:]] for h in probe]
-    key = cache_key(checkpoint, levels, dataset_fingerprint, dtype, device)
+    encoders = encoder_fingerprint(checkpoint, levels)  # hashed once: the key and the manifest hold it
+    key = _key(encoders, levels, dataset_fingerprint, dtype, device)
 
     def write(tmp: Path) -> None:
         arrays = [
@@ -193,7 +195,7 @@ def build_feature_cache(
             "precision": precision_name(device),
             "num_frames": len(frames),
             "dataset_fingerprint": dataset_fingerprint,
-            "encoder_fingerprint": encoder_fingerprint(checkpoint, levels),
+            "encoder_fingerprint": encoders,
             "checkpoint": str(checkpoint),
             "files": files,
         }

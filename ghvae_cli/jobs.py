@@ -88,21 +88,20 @@ def cache(spec: CacheJob, work: Path) -> dict[str, Any]:
 
     dataset = open_dataset(spec.data, "all")
     checkpoint, levels, dtype = Path(spec.checkpoint), spec.levels, spec.dtype
-    key = cache_key(checkpoint, levels, dataset.fingerprint, dtype)
     out = work / "features"
     if out.exists():
         try:
             existing = FeatureCache.open(out, levels)
-            if existing.manifest["key"] == key:
+            if existing.manifest["key"] == (key := cache_key(checkpoint, levels, dataset.fingerprint, dtype)):
                 return {"path": str(out), "key": key, "reused": True}
             print(f"feature cache {out} is for other weights or data; rebuilding", file=sys.stderr)
         except (FeatureCacheError, json.JSONDecodeError, ValueError) as error:
             print(f"feature cache {out} is unusable ({error}); rebuilding", file=sys.stderr)
         shutil.rmtree(out)
-    build_feature_cache(
+    built = build_feature_cache(
         checkpoint, dataset.frames_array(), levels, out, dataset_fingerprint=dataset.fingerprint, dtype=dtype
     )
-    return {"path": str(out), "key": key, "reused": False}
+    return {"path": str(out), "key": built.manifest["key"], "reused": False}
 
 
 def collect(spec: CollectJob, work: Path) -> dict[str, Any]:
