@@ -61,6 +61,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="mixed precision of the step (the paper's table is fp32; ghvae.train uses bf16 on CUDA)",
     )
     p.add_argument(
+        "--rollout",
+        action="store_true",
+        help="profile a step on the model's own rollouts, as a stage with `rollout: true` (the demo's "
+        "fine-tuning) trains; the feature-cache variants are left out (the cache holds true frames only)",
+    )
+    p.add_argument(
+        "--ssim-weight",
+        type=float,
+        help="the stage's SSIM term, as its `ssim_weight` (default 0, or the plan's)",
+    )
+    p.add_argument(
         "--variants", help="comma-separated variants (default all): " + ", ".join(_variant_names())
     )
     p.add_argument(
@@ -131,6 +142,8 @@ def _conditions(args: argparse.Namespace, base: Any) -> Any:
         horizon=args.horizon if args.horizon is not None else base.horizon,
         device=_device(args),
         autocast=torch.bfloat16 if args.autocast == "bf16" else None,
+        rollout=args.rollout or base.rollout,
+        ssim_weight=args.ssim_weight if args.ssim_weight is not None else base.ssim_weight,
     )
 
 
@@ -166,7 +179,10 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
     configs = {k: full.truncated(k) for k in ks}
     for config in configs.values():
         config.validate()
-    variants = [v.strip() for v in args.variants.split(",")] if args.variants else list(VARIANTS)
+    if args.variants:
+        variants = [v.strip() for v in args.variants.split(",")]
+    else:  # a rollout step re-encodes its own predictions: no cache can stand in for its encoders
+        variants = [name for name, v in VARIANTS.items() if not (conditions.rollout and v.cache)]
     jobs = args.jobs or (default_jobs() if args.mode == "estimate" else 1)
     progress = (lambda line: print(line, file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
     rows = build_rows(configs, variants, conditions, args.mode, jobs=jobs, progress=progress)

@@ -109,6 +109,8 @@ class Conditions:
             raise GhvaeError(f"horizon must be >= 1 step, got {self.horizon}")
         if self.device not in ("cpu", "cuda"):
             raise GhvaeError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        if self.ssim_weight < 0:
+            raise GhvaeError(f"SSIM weight must be >= 0, got {self.ssim_weight}")
 
 
 PAPER_CONDITIONS = Conditions()
@@ -239,6 +241,11 @@ def profile_step(
     if mode not in MODES:
         raise GhvaeError(f"mode must be one of {MODES}, got {mode!r}")
     conditions.validate()
+    if conditions.rollout and variant.cache:
+        raise GhvaeError(
+            f"variant {variant.name} reads the feature cache, which holds the encoders' features of true "
+            "frames; a rollout step re-encodes its own predictions: choose a variant without the cache"
+        )
     if variant.mode == "greedy" and not config.hierarchical:
         raise GhvaeError(f"variant {variant.name} is greedy; a {config.kind!r} model trains end-to-end only")
     if mode != "estimate" and conditions.device == "cuda" and not torch.cuda.is_available():

@@ -161,6 +161,18 @@ def test_cli_json_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert "paper e2e" in text and "where the bytes go" in text and "forward" in text
 
 
+def test_cli_profiles_a_rollout_step_without_the_cache_variants(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["memory", "--preset", "tiny", "--modules", "2", "--resolution", "32", "--horizon", "3"]
+    assert main([*argv, "--rollout", "--ssim-weight", "0.1", "--json", "--jobs", "1"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert row["rollout"] is True and row["ssim_weight"] == 0.1
+    assert set(row["variants"]) == {"e2e", "e2e_ckpt", "greedy", "greedy_bf16", "greedy_ckpt"}
+    config = load_model_config("tiny", {"resolution": 32}).truncated(2)
+    trained = Conditions(horizon=3, rollout=True, ssim_weight=0.1)
+    assert row["e2e_gb"] == profile_step(config, "e2e", trained).peak_bytes / 1e9
+    assert row["e2e_gb"] > profile_step(config, "e2e", Conditions(horizon=3)).peak_bytes / 1e9
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
@@ -172,6 +184,8 @@ def test_cli_json_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         (["--preset", "tiny", "--variants", "greedy,fast"], "unknown variant"),
         (["--preset", "tiny", "--batch", "0"], "batch size"),
         (["no/such/plan.yaml"], "no such plan"),
+        (["--preset", "tiny", "--rollout", "--variants", "greedy_cache"], "features of true frames"),
+        (["--preset", "tiny", "--ssim-weight", "-1"], "SSIM weight must be >= 0"),
     ],
 )
 def test_cli_refuses_bad_input(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
