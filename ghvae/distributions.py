@@ -36,7 +36,7 @@ def structural_dissimilarity(prediction: torch.Tensor, target: torch.Tensor) -> 
     A squared error lets a blurred arm and a re-sampled floor texture cost little; SSIM compares local
     structure, which both lose.
     """
-    return 1 - structural_similarity_maps(prediction.float(), target.float()).flatten(1).mean(1)
+    return 1 - structural_similarity_maps(prediction, target).flatten(1).mean(1)  # float32 at least
 
 
 def reconstruction_nll(prediction: torch.Tensor, target: torch.Tensor, likelihood: str) -> torch.Tensor:
