@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import typing
 from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import yaml
@@ -162,6 +164,23 @@ def check_field_types(cls: type, data: dict[str, Any], where: str) -> None:
                     float(value)
                     hint = f" (YAML reads {value} as text: write it with a dot, e.g. 1.0e-5)"
             raise GhvaeError(f"{where}.{name} must be {declared.__name__}, got {value!r}{hint}")
+
+
+def read_mapping(path: Path, what: str) -> dict[str, Any]:
+    """A config file as a mapping: JSON when it is named *.json (YAML 1.1 would read JSON's `1e-05` as
+    text), YAML (`safe_load`) otherwise; a clear error naming the file if it cannot be read."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+    except OSError as error:
+        raise GhvaeError(f"{what} {path}: cannot read it ({error.strerror or error})") from None
+    except (json.JSONDecodeError, yaml.YAMLError) as error:
+        kind = "JSON" if path.suffix.lower() == ".json" else "YAML"
+        raise GhvaeError(f"{what} {path}: not valid {kind}: {error}") from None
+    if not isinstance(data, dict):
+        raise GhvaeError(f"{what} {path}: expected a mapping of fields, got {type(data).__name__}")
+    return data
 
 
 PRESETS = ("tiny", "demo", "paper", "svg-demo")

@@ -6,7 +6,8 @@ h^{k-1}_{t+1}, or the frame for k = 1), and a latent head with the prior (ConvLS
 tiled action -> Gaussian over z^k_{t+1}) and the posterior (h^k_{t+1} -> mean of z^k_{t+1}, with a fixed
 standard deviation). Only the top module's latent head is used. Its `project` maps z^k to the shape of
 h^k, the top-down input of decoder k (our decision where the paper is silent; dropped, like the rest of
-the head, once a module is added above). Actions enter the prior only.
+the head, once a module is added above). Actions enter the prior (the paper) and, with
+`decoder_actions`, every decoder too (appendix C's general form p(x_{t+1} | x_t, a_t, z)).
 """
 
 from __future__ import annotations

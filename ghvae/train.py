@@ -23,7 +23,7 @@ from torch import nn
 
 from ghvae.build import build_model
 from ghvae.checkpoint import load_optimizer, load_weights, read_manifest, save_checkpoint
-from ghvae.config import ModelConfig
+from ghvae.config import ModelConfig, read_mapping
 from ghvae.distributed import (
     World,
     all_true,
@@ -77,15 +77,7 @@ class StageConfig(TrainingSpec):
 
     @classmethod
     def from_file(cls, path: Path) -> StageConfig:
-        import yaml
-
-        try:
-            data = yaml.safe_load(Path(path).read_text())
-        except yaml.YAMLError as error:
-            raise GhvaeError(f"{path}: not valid YAML/JSON: {error}") from None
-        if not isinstance(data, dict):
-            raise GhvaeError(f"{path}: a stage config must be a mapping")
-        return cls.from_dict(data)
+        return cls.from_dict(read_mapping(path, "stage config"))
 
     def step_options(self) -> StepOptions:
         options = dict(self.options)

@@ -10,6 +10,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from ghvae.config import read_mapping
 from ghvae.errors import GhvaeError
 from orchestrator.run_record import resolve_checkpoint
 
@@ -124,14 +125,7 @@ def planner_config_from_args(args: argparse.Namespace) -> Any:
 
     fields: dict[str, Any] = {}
     if args.planner_config is not None:
-        import yaml
-
-        try:
-            data = yaml.safe_load(Path(args.planner_config).read_text())
-        except (OSError, yaml.YAMLError) as error:
-            raise GhvaeError(f"--planner-config {args.planner_config}: cannot read it ({error})") from None
-        if not isinstance(data, dict):
-            raise GhvaeError(f"--planner-config {args.planner_config}: expected a mapping of planner fields")
+        data = read_mapping(Path(args.planner_config), "--planner-config")
         fields.update(data.get("planner", data))
     for flag, name in (("planner", "kind"), ("samples", "samples"), ("horizon", "horizon")):
         if getattr(args, flag) is not None:

@@ -261,6 +261,28 @@ def test_planner_config_rejects_bad_values_with_the_field_named() -> None:
         l1_cost(torch.zeros(2, 3, 3, 8, 8), torch.zeros(3, 4, 4))
 
 
+def test_a_planner_config_file_is_read_as_json_or_yaml_and_flags_override_it(tmp_path: Path) -> None:
+    import argparse
+
+    from ghvae_cli.cmd_eval import planner_config_from_args
+
+    def args(path: Path, **flags: object) -> argparse.Namespace:
+        names = ("planner", "samples", "horizon", "iterations", "elites", "min_prefix")
+        return argparse.Namespace(planner_config=str(path), hold=False, **{n: flags.get(n) for n in names})
+
+    (tmp_path / "p.json").write_text('{"planner": {"kind": "cem", "samples": 40, "min_std": 5e-02}}')
+    config = planner_config_from_args(args(tmp_path / "p.json", samples=20))
+    assert (config.kind, config.samples, config.min_std) == ("cem", 20, 0.05)
+    (tmp_path / "p.yaml").write_text("kind: shooting\nhorizon: 6\n")
+    assert planner_config_from_args(args(tmp_path / "p.yaml")).horizon == 6
+    (tmp_path / "bad.json").write_text("{kind: cem}")
+    with pytest.raises(GhvaeError, match="bad.json: not valid JSON"):
+        planner_config_from_args(args(tmp_path / "bad.json"))
+    (tmp_path / "list.yaml").write_text("- 1\n")
+    with pytest.raises(GhvaeError, match="list.yaml: expected a mapping of fields, got list"):
+        planner_config_from_args(args(tmp_path / "list.yaml"))
+
+
 # -- context and the oracle -------------------------------------------------------------------------
 def test_context_repeats_the_first_frame_with_zero_actions_before_the_start() -> None:
     f = [torch.full((3, 2, 2), float(i)) for i in range(3)]

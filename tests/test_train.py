@@ -208,3 +208,26 @@ def test_atomic_writes_get_the_mode_of_a_plain_file(tmp_path: Path) -> None:
     assert (tmp_path / "d/f").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "w/x.safetensors").stat().st_mode & 0o777 == 0o644  # save_file alone makes 0600
     assert (tmp_path / "private.txt").stat().st_mode & 0o777 == 0o600
+
+
+def test_a_json_stage_config_reads_numbers_as_json_does(
+    tmp_path: Path, synthetic_data: dict, capsys: pytest.CaptureFixture
+) -> None:
+    """`json.dumps` writes 1e-5 as `1e-05`, which YAML 1.1 reads as text: a *.json config is read as JSON."""
+    from ghvae_cli.main import main
+
+    config = stage(tmp_path, "s1", 1, synthetic_data, steps=2).__dict__
+    config["model"] = {**config["model"], "beta": 1e-5}
+    path = tmp_path / "stage.json"
+    path.write_text(json.dumps(config))
+    assert '"beta": 1e-05' in path.read_text()
+    assert main(["train-stage", "--config", str(path)]) == 0
+    result = json.loads((tmp_path / "s1/result.json").read_text())
+    assert result["steps"] == 2
+    assert json.loads((tmp_path / "s1/model/manifest.json").read_text())["config"]["beta"] == 1e-5
+
+    (tmp_path / "broken.json").write_text(path.read_text()[:-5])
+    assert main(["train-stage", "--config", str(tmp_path / "broken.json")]) == 2
+    assert "broken.json: not valid JSON" in capsys.readouterr().err
+    assert main(["train-stage", "--config", str(tmp_path / "missing.yaml")]) == 2
+    assert "missing.yaml: cannot read it (No such file or directory)" in capsys.readouterr().err
