@@ -74,11 +74,18 @@ class FrameHead(nn.Module):
     def forward(self, y: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         if self.mode == "direct":
             return torch.sigmoid(y)
+        source, colours, mask, _ = self.parts(y, frame)
+        return mask * source + (1 - mask) * colours
+
+    def parts(
+        self, y: torch.Tensor, frame: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """What `forward` composites: x_t moved along the flow, the colours, the mask, and the flow
+        (None but with `warp`). `bench/bench_frame_head.py` reads them: does the warp carry the arm?"""
         y = self.net(torch.cat([y, frame], dim=1))
         flow, colours, mask = y.split([self.flow_channels, frame.shape[1], 1], dim=1)
         source = warp(frame, flow) if self.flow_channels else frame
-        mask = torch.sigmoid(mask)
-        return mask * source + (1 - mask) * torch.sigmoid(colours)
+        return source, torch.sigmoid(colours), torch.sigmoid(mask), flow if self.flow_channels else None
 
 
 def warp(frame: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:

@@ -15,20 +15,21 @@ model:
   preset: demo
   modules: 2
 stages:
-  steps: 200
+  steps: 600
   batch_size: 4
   lr: 0.001
   checkpoint_every: 100
   log_every: 10
   feature_cache: true
   cache_dtype: float16
-  per_module: {1: {steps: 500}}
+  per_module: {1: {steps: 900}}
 finetune:
   steps: 200
   batch_size: 4
   lr: 0.0003
   lr_schedule: cosine
   rollout: true          # the model learns to continue from its own frames (not in the paper)
+  ssim_weight: 0.05      # + 0.05 x (1 - SSIM) of each predicted frame (not in the paper; docs/model.md)
 evaluations:
   - {kind: video, samples: 3, windows: 32, per_stage: true}
   - kind: plan
@@ -43,5 +44,6 @@ evaluations:
 resources:
   backend: local
   cpus_per_job: 2        # two threads a job: the stages and the model's planning are the critical path
-  max_parallel: 2
+  # max_parallel: the default, cores / cpus_per_job (one job at a time on 2 cores): two 2-thread jobs on
+  # 2 cores slowed the critical path more than running the other job later (docs/demo.md: 10.4 -> 8.5 min)
   retries: 1
