@@ -57,5 +57,5 @@ evaluations:
 resources:
   backend: local
   cpus_per_job: 2        # as the demo: the stages and the model's planning are the critical path
-  max_parallel: 2
+  # max_parallel: the default, cores / cpus_per_job, as the demo (docs/orchestrator.md, "Backends")
   retries: 1
