@@ -1,7 +1,6 @@
 # A model that plans (docs/evaluation.md, "A plan that plans"), end to end through the orchestrator.
-# Measured on 2 CPU cores: 37.7 min of jobs (two submissions: the first, at the paper's 140 sequences,
-# was cancelled in planning, which would have taken ~70 min; the second reused its stages by key); the final model beats
-# copy-last-frame by 2.97 dB / 0.018 SSIM and solves 36% +- 6 of the 59 tasks (oracle 68%, random 7%).
+# Measured on 2 CPU cores (bf16), one submission from a fresh clone: 24.1 min; the final model beats
+# copy-last-frame by 3.08 dB / 0.018 SSIM and solves 39% +- 6 of the 59 tasks (oracle 68%, random 7%).
 # The demo's recipe on 2.5x the exploration data (300 episodes) with a longer stage 1 (every later stage
 # decodes through its frozen pixel decoder); greedy K = 1, 2; end-to-end fine-tuning on the model's own
 # rollouts; then visual-foresight planning on the 59 reference tasks of docs/evaluation.md (two draws of
