@@ -67,6 +67,7 @@ def main() -> None:
 
     inputs: dict[str, torch.Tensor] = {}
     heads[0].register_forward_hook(lambda _, args_, out: inputs.update(y=args_[0], frame=args_[1], out=out))
+    torch.manual_seed(0)  # the posterior's sample of z, as a training step draws it
     with torch.no_grad():
         model.loss(frames, actions, context)
         _, _, mask, flow = heads[0].parts(inputs["y"], inputs["frame"])

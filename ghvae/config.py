@@ -170,14 +170,14 @@ def read_mapping(path: Path, what: str) -> dict[str, Any]:
     """A config file as a mapping: JSON when it is named *.json (YAML 1.1 would read JSON's `1e-05` as
     text), YAML (`safe_load`) otherwise; a clear error naming the file if it cannot be read."""
     path = Path(path)
+    is_json = path.suffix.lower() == ".json"
     try:
         text = path.read_text()
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+        data = json.loads(text) if is_json else yaml.safe_load(text)
     except OSError as error:
         raise GhvaeError(f"{what} {path}: cannot read it ({error.strerror or error})") from None
     except (json.JSONDecodeError, yaml.YAMLError) as error:
-        kind = "JSON" if path.suffix.lower() == ".json" else "YAML"
-        raise GhvaeError(f"{what} {path}: not valid {kind}: {error}") from None
+        raise GhvaeError(f"{what} {path}: not valid {'JSON' if is_json else 'YAML'}: {error}") from None
     if not isinstance(data, dict):
         raise GhvaeError(f"{what} {path}: expected a mapping of fields, got {type(data).__name__}")
     return data

@@ -181,8 +181,8 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
         config.validate()
     if args.variants:
         variants = [v.strip() for v in args.variants.split(",")]
-    else:  # a rollout step re-encodes its own predictions: no cache can stand in for its encoders
-        variants = [name for name, v in VARIANTS.items() if not (conditions.rollout and v.cache)]
+    else:
+        variants = [name for name, v in VARIANTS.items() if v.fits(conditions)]
     jobs = args.jobs or (default_jobs() if args.mode == "estimate" else 1)
     progress = (lambda line: print(line, file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
     rows = build_rows(configs, variants, conditions, args.mode, jobs=jobs, progress=progress)

@@ -45,5 +45,5 @@ resources:
   backend: local
   cpus_per_job: 2        # two threads a job: the stages and the model's planning are the critical path
   # max_parallel: the default, cores / cpus_per_job (one job at a time on 2 cores): two 2-thread jobs on
-  # 2 cores slowed the critical path more than running the other job later (docs/demo.md: 10.4 -> 8.5 min)
+  # 2 cores slowed the critical path more than running the other job later (docs/demo.md: 10.2 -> 8.5 min of jobs)
   retries: 1

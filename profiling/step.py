@@ -59,6 +59,11 @@ class Variant:
     options: StepOptions
     label: str
 
+    def fits(self, conditions: Conditions) -> bool:
+        """Whether a stage can train this way under `conditions`: a rollout step re-encodes its own
+        predictions, so no cache of the encoders' features of true frames can stand in for them."""
+        return not (conditions.rollout and self.cache)
+
 
 VARIANTS: dict[str, Variant] = {
     v.name: v
@@ -241,7 +246,7 @@ def profile_step(
     if mode not in MODES:
         raise GhvaeError(f"mode must be one of {MODES}, got {mode!r}")
     conditions.validate()
-    if conditions.rollout and variant.cache:
+    if not variant.fits(conditions):
         raise GhvaeError(
             f"variant {variant.name} reads the feature cache, which holds the encoders' features of true "
             "frames; a rollout step re-encodes its own predictions: choose a variant without the cache"
