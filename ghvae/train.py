@@ -151,8 +151,9 @@ def stage_step(
     autocast_dtype: torch.dtype | None = None,
     rollout: bool = False,
     ssim_weight: float = 0.0,
+    ema_decay: float = 0.0,
 ) -> dict[str, float]:
-    """Forward, ELBO, backward, gradient average across ranks, clip, optimizer step."""
+    """Forward, ELBO, backward, gradient average across ranks, clip, optimizer step, weight average."""
     frames = batch["frames"].to(world.device).float() / 255.0
     actions = batch["actions"].to(world.device)
     features = [f.to(world.device) for f in batch["features"]] if batch.get("features") else None
@@ -167,6 +168,8 @@ def stage_step(
     average_gradients(params, world)
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip) if grad_clip else torch.tensor(0.0)
     optimizer.step()
+    if ema_decay:
+        update_average(optimizer, params, ema_decay)
     return {
         "loss": out.loss.item(),
         "recon": out.recon.item(),
@@ -174,6 +177,31 @@ def stage_step(
         "mse": out.mse.item(),
         "grad_norm": float(grad_norm),
     }
+
+
+AVERAGE = "ema"  # the key of a parameter's running average in its optimizer state
+
+
+@torch.no_grad()
+def update_average(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], decay: float) -> None:
+    """An exponential moving average of the weights, kept in the optimizer's per-parameter state so that
+    in-stage checkpoints carry it and a resumed stage ends where an uninterrupted one does. It starts at
+    zero and `use_average` divides out that start (as Adam does its moments): no weight on the stage's
+    initial weights, at any decay."""
+    for p in params:
+        state = optimizer.state[p]
+        if AVERAGE not in state:
+            state[AVERAGE], state[f"{AVERAGE}_updates"] = torch.zeros_like(p), 0
+        state[AVERAGE].lerp_(p.detach(), 1.0 - decay)
+        state[f"{AVERAGE}_updates"] += 1
+
+
+@torch.no_grad()
+def use_average(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], decay: float) -> None:
+    """Load each parameter's running average into it (the stage's model is the average)."""
+    for p in params:
+        state = optimizer.state[p]
+        p.copy_(state[AVERAGE] / (1.0 - decay ** state[f"{AVERAGE}_updates"]))
 
 
 # -- data -------------------------------------------------------------------------------------------
@@ -328,6 +356,7 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
                         autocast_dtype=autocast,
                         rollout=config.rollout,
                         ssim_weight=config.ssim_weight,
+                        ema_decay=config.ema_decay,
                     )
             except NonFiniteLossError as error:
                 last = latest_step_checkpoint(output)
@@ -356,6 +385,8 @@ def _train(config: StageConfig, output: Path, world: World) -> dict[str, Any]:
     finally:
         stop.restore()
         progress.close()
+    if config.ema_decay and config.steps > start_step:
+        use_average(optimizer, params, config.ema_decay)
     val = evaluate(
         model,
         val_data,

@@ -19,7 +19,7 @@ from ghvae.checkpoint import load_model, load_weights
 from ghvae.config import load_model_config
 from ghvae.errors import GhvaeError, NonFiniteLossError
 from ghvae.model import GHVAE
-from ghvae.train import StageConfig, prepare_stage_model, train_stage
+from ghvae.train import StageConfig, prepare_stage_model, train_stage, update_average, use_average
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -118,7 +118,8 @@ def wait_for(path: Path, process: subprocess.Popen, timeout: float = 120) -> Non
 
 
 def test_a_killed_stage_resumes_to_the_same_weights(tmp_path: Path, synthetic_data: dict) -> None:
-    fields = dict(steps=40, checkpoint_every=10, log_every=5)
+    """With a weight average too: the in-stage checkpoints must carry it, or the resumed one would differ."""
+    fields = dict(steps=40, checkpoint_every=10, log_every=5, ema_decay=0.9)
     reference = train_stage(stage(tmp_path, "reference", 1, synthetic_data, **fields))
     process = run_stage_process(stage(tmp_path, "killed", 1, synthetic_data, **fields), tmp_path)
     wait_for(tmp_path / "killed/checkpoints/step-00000010/manifest.json", process)
@@ -132,6 +133,29 @@ def test_a_killed_stage_resumes_to_the_same_weights(tmp_path: Path, synthetic_da
     assert all(torch.equal(a[k], b[k]) for k in a)
     steps = [m["step"] for m in metrics(tmp_path / "killed")]
     assert steps == sorted(set(steps)) and steps[-1] == 40
+
+
+def test_the_weight_average_is_the_bias_corrected_exponential_average_of_the_steps() -> None:
+    weight = torch.nn.Parameter(torch.zeros(2))
+    optimizer = torch.optim.AdamW([weight], lr=0.1)
+    for value in (1.0, 2.0, 4.0):
+        weight.data.fill_(value)  # as if the optimizer had stepped there
+        update_average(optimizer, [weight], decay=0.5)
+    use_average(optimizer, [weight], decay=0.5)
+    # weights 0.25, 0.5, 1 on 1, 2, 4 (each newer step counts twice the one before), normalised by 1.75
+    torch.testing.assert_close(weight.data, torch.full((2,), (0.25 * 1 + 0.5 * 2 + 1 * 4) / 1.75))
+
+
+def test_a_stage_with_a_weight_average_publishes_the_average_not_its_last_weights(
+    tmp_path: Path, synthetic_data: dict
+) -> None:
+    plain = train_stage(stage(tmp_path, "plain", 1, synthetic_data, steps=6))
+    averaged = train_stage(stage(tmp_path, "averaged", 1, synthetic_data, steps=6, ema_decay=0.5))
+    assert averaged["train"] == plain["train"]  # the same steps: the average does not steer training
+    a = load_file(Path(plain["model"]) / "module_1.safetensors")
+    b = load_file(Path(averaged["model"]) / "module_1.safetensors")
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    assert averaged["val_loss"] != plain["val_loss"]
 
 
 def test_sigterm_checkpoints_and_exits_cancelled(tmp_path: Path, synthetic_data: dict) -> None:
