@@ -72,6 +72,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="the stage's SSIM term, as its `ssim_weight` (default 0, or the plan's)",
     )
     p.add_argument(
+        "--ema-decay",
+        type=float,
+        help="the stage's weight average, as its `ema_decay` (default 0, or the plan's): one more "
+        "copy of the trainable weights, in the optimizer's state",
+    )
+    p.add_argument(
         "--variants", help="comma-separated variants (default all): " + ", ".join(_variant_names())
     )
     p.add_argument(
@@ -144,6 +150,7 @@ def _conditions(args: argparse.Namespace, base: Any) -> Any:
         autocast=torch.bfloat16 if args.autocast == "bf16" else None,
         rollout=args.rollout or base.rollout,
         ssim_weight=args.ssim_weight if args.ssim_weight is not None else base.ssim_weight,
+        ema_decay=args.ema_decay if args.ema_decay is not None else base.ema_decay,
     )
 
 
@@ -197,6 +204,7 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
             "autocast": dtype_name(conditions.autocast),
             "rollout": conditions.rollout,
             "ssim_weight": conditions.ssim_weight,
+            "ema_decay": conditions.ema_decay,
         }
         out = [{**row.to_dict(), **what, "config": configs[row.modules].to_dict()} for row in rows]
         print(json.dumps(out, indent=2))
@@ -238,6 +246,7 @@ def plan_target(path: Path) -> Any:
         horizon=stage["data"]["horizon"],
         rollout=stage["rollout"],
         ssim_weight=stage["ssim_weight"],
+        ema_decay=stage["ema_decay"],
     )
     return PlanTarget(plan.model.preset, model, conditions, sweep_ignored=bool(raw.get("sweep")))
 

@@ -26,10 +26,10 @@ stages:
 finetune:
   steps: 200
   batch_size: 4
-  lr: 0.0003
-  lr_schedule: cosine
+  lr: 0.0005             # constant, with the weight average below doing what a decaying schedule would
   rollout: true          # the model learns to continue from its own frames (not in the paper)
   ssim_weight: 0.05      # + 0.05 x (1 - SSIM) of each predicted frame (not in the paper; docs/model.md)
+  ema_decay: 0.99        # the fine-tuned model is the average of its weights over ~100 steps (docs/model.md)
 evaluations:
   - {kind: video, samples: 3, windows: 32, per_stage: true}
   - kind: plan

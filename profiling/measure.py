@@ -115,6 +115,7 @@ def measure_step(config: ModelConfig, variant: Variant, conditions: Conditions) 
             autocast_dtype=conditions.autocast,
             rollout=conditions.rollout,
             ssim_weight=conditions.ssim_weight,
+            ema_decay=conditions.ema_decay,
         )
 
     step()

@@ -346,8 +346,10 @@ def format_table(rows: list[Row], conditions: Conditions, title: str = "") -> st
     digits = 2 if unit == "GB" else 0  # the paper's figures have 3 significant digits
     devices = sorted({p.device for r in rows for p in r.profiles.values()})
     precision = f"autocast {dtype_name(conditions.autocast)}" if conditions.autocast else "fp32"
-    training = (", on its own rollouts" if conditions.rollout else "") + (
-        f", SSIM weight {conditions.ssim_weight:g}" if conditions.ssim_weight else ""
+    training = (
+        (", on its own rollouts" if conditions.rollout else "")
+        + (f", SSIM weight {conditions.ssim_weight:g}" if conditions.ssim_weight else "")
+        + (f", weight average {conditions.ema_decay:g}" if conditions.ema_decay else "")
     )
     lines = [title] if title else []
     lines.append(
@@ -432,7 +434,7 @@ def format_breakdown(rows: list[Row]) -> str:
     unit, scale = _unit(rows)
     lines = [
         f"where the bytes go at each peak ({unit}): parameters trainable / frozen, gradients, optimizer state "
-        "(AdamW exp_avg, exp_avg_sq, step), activations saved for backward, inputs (the batch and cached "
+        "(AdamW exp_avg, exp_avg_sq, step; the weight average with ema_decay), activations saved for backward, inputs (the batch and cached "
         "features), temporaries (everything else live: outputs not saved, recomputed activations, "
         "gradients of activations)"
     ]

@@ -67,6 +67,7 @@ class StageRecord:
     autocast: torch.dtype | None  # the stage's autocast dtype (None: fp32)
     rollout: bool  # trained on its own rollouts (a rollout step holds more than a teacher-forced one)
     ssim_weight: float
+    ema_decay: float
 
 
 def _stage_options(options: dict[str, Any]) -> StepOptions:
@@ -125,6 +126,7 @@ def find_stages(run_dir: Path) -> list[StageRecord]:
                 autocast=_recorded_autocast(result, stage_dir),
                 rollout=bool(spec.get("rollout", False)),
                 ssim_weight=float(spec.get("ssim_weight", 0.0)),
+                ema_decay=float(spec.get("ema_decay", 0.0)),
             )
         )
     if not records:
@@ -161,6 +163,7 @@ def estimate_stage(record: StageRecord, defaults: Conditions = PAPER_CONDITIONS)
         autocast=record.autocast,
         rollout=record.rollout,
         ssim_weight=record.ssim_weight,
+        ema_decay=record.ema_decay,
     )
     variant = Variant(
         name=f"{record.mode}-stage-{record.stage}",

@@ -32,7 +32,7 @@ from torch._subclasses.fake_tensor import FakeTensor, FakeTensorMode
 from ghvae.config import ModelConfig
 from ghvae.distributed import World
 from ghvae.errors import GhvaeError
-from ghvae.train import build_stage_model, stage_step
+from ghvae.train import build_stage_model, stage_step, update_average
 from ghvae.video_model import StepOptions, VideoModel
 from profiling.tracker import (
     CATEGORIES,
@@ -104,6 +104,7 @@ class Conditions:
     autocast: torch.dtype | None = None  # what `ghvae.train` uses on CUDA is bfloat16; the paper's is fp32
     rollout: bool = False  # the stage's training field: the model continues from its own frames
     ssim_weight: float = 0.0  # the stage's training field: an SSIM term in the loss
+    ema_decay: float = 0.0  # the stage's training field: a running average of the weights (optimizer state)
 
     def validate(self) -> None:
         if self.batch_size < 1:
@@ -116,6 +117,8 @@ class Conditions:
             raise GhvaeError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.ssim_weight < 0:
             raise GhvaeError(f"SSIM weight must be >= 0, got {self.ssim_weight}")
+        if not 0 <= self.ema_decay < 1:
+            raise GhvaeError(f"weight-average decay must be in [0, 1), got {self.ema_decay}")
 
 
 PAPER_CONDITIONS = Conditions()
@@ -234,7 +237,7 @@ def profile_step(
     """Profile one training step of stage K = config.num_modules, as it is from the second step on.
 
     Before the profiled step, a warm-up creates what every later step starts with: a gradient for each
-    trainable parameter and AdamW's state. By default it sets zero gradients and runs `optimizer.step()`
+    trainable parameter, AdamW's state (and the weight average). By default it sets zero gradients and runs `optimizer.step()`
     (the same tensors a first real step leaves, without its forward and backward pass); if the profiled step shows
     a trainable parameter that received no gradient, the warm-up would have counted one too many, and
     the profile is redone with a real first step (`real_warmup`).
@@ -324,6 +327,7 @@ def _profile(
                     autocast_dtype=conditions.autocast,
                     rollout=conditions.rollout,
                     ssim_weight=conditions.ssim_weight,
+                    ema_decay=conditions.ema_decay,
                 )
             tracker.phase = "idle"
 
@@ -341,6 +345,8 @@ def _profile(
             for p in params:
                 p.grad = torch.zeros_like(p)
             optimizer.step()
+            if conditions.ema_decay:  # the weight average a first real step leaves
+                update_average(optimizer, params, conditions.ema_decay)
         tag_state()
         hook = optimizer.register_step_pre_hook(lambda *_: setattr(tracker, "phase", "optimizer"))
         tracker.reset_peak()

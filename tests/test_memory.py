@@ -173,6 +173,14 @@ def test_cli_profiles_a_rollout_step_without_the_cache_variants(capsys: pytest.C
     assert row["e2e_gb"] > profile_step(config, "e2e", Conditions(horizon=3)).peak_bytes / 1e9
 
 
+def test_a_weight_average_costs_one_more_copy_of_the_trainable_weights_in_optimizer_state() -> None:
+    config = load_model_config("tiny", num_modules=2)
+    plain = profile_step(config, "greedy", TINY)
+    averaged = profile_step(config, "greedy", replace(TINY, ema_decay=0.99))
+    assert averaged.breakdown["optimizer"] - plain.breakdown["optimizer"] == plain.trainable_param_bytes
+    assert averaged.frozen_optimizer_bytes == 0  # frozen modules are not averaged
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
@@ -186,6 +194,7 @@ def test_cli_profiles_a_rollout_step_without_the_cache_variants(capsys: pytest.C
         (["no/such/plan.yaml"], "no such plan"),
         (["--preset", "tiny", "--rollout", "--variants", "greedy_cache"], "features of true frames"),
         (["--preset", "tiny", "--ssim-weight", "-1"], "SSIM weight must be >= 0"),
+        (["--preset", "tiny", "--ema-decay", "1"], "weight-average decay must be in [0, 1)"),
     ],
 )
 def test_cli_refuses_bad_input(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -213,7 +222,7 @@ def test_cli_reads_a_plan(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert rows[1]["greedy_gb"] == expected.peak_bytes / 1e9  # batch 2, horizon 3, 32x32 from the plan
 
 
-FINETUNE = {"rollout": True, "ssim_weight": 0.1}  # training fields a profiled step must follow
+FINETUNE = {"rollout": True, "ssim_weight": 0.1, "ema_decay": 0.9}  # fields a profiled step must follow
 
 
 def test_run_directory_sets_estimates_beside_measured_peaks(
@@ -222,6 +231,7 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
     run = tmp_path / "run"
     init = None
     # greedy stages 1 and 2, then end-to-end fine-tuning on the model's own rollouts with an SSIM term
+    # and a weight average
     for name, k, training in (
         ("train-1", 1, {}),
         ("train-2", 2, {}),
@@ -266,7 +276,8 @@ def test_run_directory_sets_estimates_beside_measured_peaks(
         autocast=autocast_dtype("cpu"),
     )
     assert rows[1]["estimate_gb"] == profile_step(stage_two, "greedy", conditions).peak_bytes / 1e9
-    # the fine-tuning is estimated as it trained: a rollout step with its SSIM term, not a teacher-forced one
+    # the fine-tuning is estimated as it trained (a rollout step, its SSIM term and weight average), not as
+    # a teacher-forced one
     teacher_forced = profile_step(stage_two, "e2e", conditions).peak_bytes / 1e9
     finetuned = profile_step(stage_two, "e2e", replace(conditions, **FINETUNE)).peak_bytes / 1e9
     assert rows[2]["estimate_gb"] == finetuned > teacher_forced
