@@ -33,6 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "target", nargs="?", type=Path, help="a plan (YAML) or a run directory (default: --preset)"
     )
     p.add_argument("--preset", help="a model preset (default: paper)")
+    p.add_argument(
+        "--finetune",
+        action="store_true",
+        help="for a plan: profile under its fine-tuning's conditions (batch, rollout, SSIM term, weight "
+        "average) instead of its last greedy stage's",
+    )
     p.add_argument("--modules", help="K to profile: a number, a range or a list (1-6, 3, 2,4,6); default all")
     p.add_argument("--batch", type=int, help="batch size (default 1, or the plan's stages.batch_size)")
     p.add_argument("--horizon", type=int, help="rollout horizon (default 10, or the plan's)")
@@ -133,6 +139,11 @@ def memory_command(args: argparse.Namespace) -> int:
         raise GhvaeError(f"{args.target}: no such plan file or run directory")
     if args.jobs is not None and args.jobs < 1:
         raise GhvaeError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.finetune and (args.target is None or args.target.is_dir()):
+        raise GhvaeError(
+            "--finetune profiles a plan's fine-tuning: give a plan (a run directory's stages "
+            "are each profiled as they trained already)"
+        )
     if args.target is not None and args.target.is_dir():
         return _run_dir_command(args, started)
     return _table_command(args, started)
@@ -168,12 +179,15 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
     from profiling.step import PAPER_CONDITIONS, VARIANTS
 
     if args.target is not None:
-        plan = plan_target(args.target)
+        plan = plan_target(args.target, finetune=args.finetune)
         full = plan.config
         if args.resolution is not None:
             full = replace(full, resolution=args.resolution)
         conditions = _conditions(args, plan.conditions)
-        title = f"plan {args.target} (preset {plan.preset}), {full.resolution}x{full.resolution}x3 frames"
+        what = "its fine-tuning's conditions" if args.finetune else "its last stage's conditions"
+        title = (
+            f"plan {args.target} (preset {plan.preset}, {what}), {full.resolution}x{full.resolution}x3 frames"
+        )
         if plan.sweep_ignored:
             print(f"note: {args.target} has a sweep; profiling its base model", file=sys.stderr)
     else:
@@ -224,11 +238,12 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
     return 0
 
 
-def plan_target(path: Path) -> Any:
-    """What `ghvae memory PLAN` profiles: the model and conditions of the plan's last training stage, as
-    the orchestrator's jobs for the plan (`orchestrator.jobs.expand`) train it. A sweep's base plan
-    (without its members' overrides) is profiled; every member is validated first, as `ghvae submit` does,
-    except against the disk: a paper plan is sized on a machine without its dataset.
+def plan_target(path: Path, finetune: bool = False) -> Any:
+    """What `ghvae memory PLAN` profiles: the model and conditions of the plan's last training stage (or,
+    with `finetune`, of its fine-tuning), as the orchestrator's jobs for the plan (`orchestrator.jobs.expand`)
+    train it. A sweep's base plan (without its members' overrides) is profiled; every member is validated
+    first, as `ghvae submit` does, except against the disk: a paper plan is sized on a machine without its
+    dataset.
     """
     from ghvae.config import ModelConfig
     from orchestrator.jobs import expand
@@ -238,7 +253,11 @@ def plan_target(path: Path) -> Any:
 
     raw, _ = load_plan(path, on_disk=False)
     plan = validate_plan_mapping({k: v for k, v in raw.items() if k != "sweep"}, str(path))
-    stage = [job for job in expand(plan) if job.kind == "train"][-1].spec
+    kind = "finetune" if finetune else "train"
+    jobs = [job for job in expand(plan) if job.kind == kind]
+    if not jobs:
+        raise GhvaeError(f"--finetune: {path} has no finetune section to profile; drop --finetune")
+    stage = jobs[-1].spec
     model = ModelConfig.from_dict(stage["model"])
     conditions = Conditions(
         batch_size=stage["batch_size"],

@@ -14,6 +14,7 @@ from torch import nn
 from torch._subclasses.fake_tensor import FakeTensorMode
 
 from ghvae.config import load_model_config
+from ghvae.errors import GhvaeError
 from ghvae.precision import autocast_dtype
 from ghvae.train import StageConfig, train_stage
 from ghvae_cli.main import main
@@ -195,6 +196,7 @@ def test_a_weight_average_costs_one_more_copy_of_the_trainable_weights_in_optimi
         (["--preset", "tiny", "--rollout", "--variants", "greedy_cache"], "features of true frames"),
         (["--preset", "tiny", "--ssim-weight", "-1"], "SSIM weight must be >= 0"),
         (["--preset", "tiny", "--ema-decay", "1"], "weight-average decay must be in [0, 1)"),
+        (["--preset", "tiny", "--finetune"], "give a plan"),
     ],
 )
 def test_cli_refuses_bad_input(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -349,6 +351,21 @@ def test_memory_plan_profiles_what_the_orchestrator_trains(plan: Path) -> None:
         base.dataset.horizon,
     )
     assert target.sweep_ignored == bool(raw.get("sweep"))
+    finetuned = [job.spec for job in expand(base) if job.kind == "finetune"]
+    if not finetuned:
+        with pytest.raises(GhvaeError, match="has no finetune section"):
+            plan_target(plan, finetune=True)
+        return
+    target = plan_target(plan, finetune=True)  # the fine-tuning's training fields, not the stages'
+    assert target.config == ModelConfig.from_dict(finetuned[-1]["model"])
+    assert (target.conditions.batch_size, target.conditions.rollout) == (
+        finetuned[-1]["batch_size"],
+        finetuned[-1]["rollout"],
+    )
+    assert (target.conditions.ssim_weight, target.conditions.ema_decay) == (
+        finetuned[-1]["ssim_weight"],
+        finetuned[-1]["ema_decay"],
+    )
 
 
 def test_memory_plan_uses_the_orchestrator_defaults(
