@@ -1,5 +1,5 @@
-# The paper's ablations on our data (docs/ablations.md): one sweep sharing the demo's data, goal
-# tasks and -- through job keys -- its greedy stages 1 and 2, so after `make demo` only the rest runs.
+# The paper's ablations on our data (docs/ablations.md): one sweep on the demo's data (its members share
+# jobs through job keys: the greedy members' stage 1, the data; the demo's own stages are longer).
 # Every member trains 900 steps of batch 4 before any fine-tuning:
 #   greedy:   greedy K = 1..3 (500 + 2 x 200 steps; Ablation 1, every stage scored), then 200 steps of
 #             end-to-end fine-tuning on the model's own rollouts (Ablation 2)
@@ -10,8 +10,7 @@
 #   paper:    K = 1 for 900 steps with the paper's settings (output: direct, actions in the prior only,
 #             beta 1e-4): what the demo preset's deviations are measured against
 # Video metrics only (every stage, beside copy-last-frame): planning is judged by jobs/tabletop.yaml.
-# Measured: all six members in 89 min of wall clock on 2 CPU cores (bf16 autocast) after `make demo`,
-# with other work beside it; the tables and findings are in docs/ablations.md.
+# The tables, findings and wall-clock time are in docs/ablations.md.
 name: ablations
 seed: 0
 dataset:
@@ -42,8 +41,7 @@ evaluations:
   - {kind: video, samples: 3, windows: 32, per_stage: true}
 resources:
   backend: local
-  cpus_per_job: 2
-  max_parallel: 2
+  cpus_per_job: 2        # max_parallel at its default, cores / cpus_per_job: one job at a time on 2 cores
   retries: 1
 sweep:
   members:
