@@ -46,9 +46,8 @@ class TrainingSpec(Spec):
     rollout: bool = False  # train on the model's own rollouts (not in a greedy stage reading a feature cache)
     lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine: from lr to lr / 10 over the steps
     ssim_weight: float = Field(0.0, ge=0)  # add this x (1 - SSIM) of each predicted frame to the loss
-    ema_decay: float = Field(
-        0.0, ge=0, lt=1
-    )  # the stage's model is this average of its weights (0: the last)
+    # the stage's model is the exponential moving average of its weights at this decay (0: its last weights)
+    ema_decay: float = Field(0.0, ge=0, lt=1)
 
 
 class CollectSpec(Spec):

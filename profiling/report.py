@@ -434,8 +434,8 @@ def format_breakdown(rows: list[Row]) -> str:
     unit, scale = _unit(rows)
     lines = [
         f"where the bytes go at each peak ({unit}): parameters trainable / frozen, gradients, optimizer state "
-        "(AdamW exp_avg, exp_avg_sq, step; the weight average with ema_decay), activations saved for backward, inputs (the batch and cached "
-        "features), temporaries (everything else live: outputs not saved, recomputed activations, "
+        "(AdamW exp_avg, exp_avg_sq, step; the weight average with ema_decay), activations saved for "
+        "backward, inputs (the batch and cached features), temporaries (everything else live: outputs not saved, recomputed activations, "
         "gradients of activations)"
     ]
     head = (

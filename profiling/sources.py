@@ -25,7 +25,8 @@ GB = 1e9
 
 @dataclass(frozen=True)
 class PlanTarget:
-    """A plan's model (at its full K) and the conditions its last training stage trains under.
+    """A plan's model (at its full K) and the conditions its last training stage (or its fine-tuning)
+    trains under.
 
     Made by `ghvae_cli.cmd_memory.plan_target` from the orchestrator's own jobs for the plan, so a
     plan profiles as the orchestrator trains it; this package never reads plans itself.
