@@ -70,6 +70,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=None, help="default: the plan's fine-tuning lr, else 1e-4")
     p.add_argument("--batch-size", type=int, default=None, help="default: the plan's, else 8")
     p.add_argument("--lr-schedule", choices=["constant", "cosine"], default=None)
+    p.add_argument(
+        "--ema-decay", type=float, default=None, help="weight average (default: the plan's, else 0: none)"
+    )
     p.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS)
     p.add_argument("--detach", action="store_true")
     p.set_defaults(func=finetune_command)
@@ -145,8 +148,14 @@ def finetune_command(args: argparse.Namespace) -> int:
     from orchestrator.finetune import add_finetune
     from orchestrator.store import Store
 
-    changes = {"steps": args.steps, "lr": args.lr, "batch_size": args.batch_size}
-    job_id = add_finetune(Store(args.runs_dir), args.run, changes | {"lr_schedule": args.lr_schedule})
+    changes = {
+        "steps": args.steps,
+        "lr": args.lr,
+        "batch_size": args.batch_size,
+        "lr_schedule": args.lr_schedule,
+        "ema_decay": args.ema_decay,
+    }
+    job_id = add_finetune(Store(args.runs_dir), args.run, changes)
     print(f"{args.run}: added {job_id} (from the greedy stages' model)", file=sys.stderr)
     return _start(args, [args.run])
 

@@ -114,6 +114,10 @@ def test_finetune_again_after_a_finished_fine_tuning_adds_a_job_keyed_by_its_set
     with pytest.raises(GhvaeError, match=rf"finetune-2, pending\); `ghvae resume {run_id}` continues it"):
         add_finetune(store, run_id, {"steps": 20})
     assert add_finetune(store, run_id, {"steps": 20, "lr": 1e-3}) == "finetune-3"
+    assert add_finetune(store, run_id, {"steps": 20, "ema_decay": 0.99}) == "finetune-4"
+    assert {j["id"]: j for j in store.jobs(run_id)}["finetune-4"]["spec"]["ema_decay"] == 0.99
+    with pytest.raises(GhvaeError, match="ema_decay"):
+        add_finetune(store, run_id, {"steps": 20, "ema_decay": 1.0})  # an average needs a decay below 1
 
 
 def test_the_finetune_command_refuses_an_identical_request_in_one_line(
