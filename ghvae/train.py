@@ -167,9 +167,7 @@ def stage_step(
     out.loss.backward()
     average_gradients(params, world)
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip) if grad_clip else torch.tensor(0.0)
-    optimizer.step()
-    if ema_decay:
-        update_average(optimizer, params, ema_decay)
+    apply_update(optimizer, params, ema_decay)
     return {
         "loss": out.loss.item(),
         "recon": out.recon.item(),
@@ -180,6 +178,14 @@ def stage_step(
 
 
 AVERAGE = "ema"  # the key of a parameter's running average in its optimizer state
+
+
+def apply_update(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], ema_decay: float) -> None:
+    """The optimizer step and, with `ema_decay`, the weight average after it: what an update leaves
+    behind, for a training step and for the memory profiler's warm-up alike."""
+    optimizer.step()
+    if ema_decay:
+        update_average(optimizer, params, ema_decay)
 
 
 @torch.no_grad()

@@ -184,10 +184,8 @@ def _table_command(args: argparse.Namespace, started: float) -> int:
         if args.resolution is not None:
             full = replace(full, resolution=args.resolution)
         conditions = _conditions(args, plan.conditions)
-        what = "its fine-tuning's conditions" if args.finetune else "its last stage's conditions"
-        title = (
-            f"plan {args.target} (preset {plan.preset}, {what}), {full.resolution}x{full.resolution}x3 frames"
-        )
+        stage = "its fine-tuning's conditions" if args.finetune else "its last stage's conditions"
+        title = f"plan {args.target} (preset {plan.preset}, {stage}), {full.resolution}x{full.resolution}x3 frames"
         if plan.sweep_ignored:
             print(f"note: {args.target} has a sweep; profiling its base model", file=sys.stderr)
     else:

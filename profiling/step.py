@@ -32,7 +32,7 @@ from torch._subclasses.fake_tensor import FakeTensor, FakeTensorMode
 from ghvae.config import ModelConfig
 from ghvae.distributed import World
 from ghvae.errors import GhvaeError
-from ghvae.train import build_stage_model, stage_step, update_average
+from ghvae.train import apply_update, build_stage_model, stage_step
 from ghvae.video_model import StepOptions, VideoModel
 from profiling.tracker import (
     CATEGORIES,
@@ -237,10 +237,10 @@ def profile_step(
     """Profile one training step of stage K = config.num_modules, as it is from the second step on.
 
     Before the profiled step, a warm-up creates what every later step starts with: a gradient for each
-    trainable parameter, AdamW's state (and the weight average). By default it sets zero gradients and runs `optimizer.step()`
-    (the same tensors a first real step leaves, without its forward and backward pass); if the profiled step shows
-    a trainable parameter that received no gradient, the warm-up would have counted one too many, and
-    the profile is redone with a real first step (`real_warmup`).
+    trainable parameter, AdamW's state and any weight average. By default it sets zero gradients and runs
+    `ghvae.train.apply_update` (the same tensors a first real step leaves, without its forward and backward
+    pass); if the profiled step shows a trainable parameter that received no gradient, the warm-up would
+    have counted one too many, and the profile is redone with a real first step (`real_warmup`).
     """
     if isinstance(variant, str):
         if variant not in VARIANTS:
@@ -344,9 +344,7 @@ def _profile(
         else:
             for p in params:
                 p.grad = torch.zeros_like(p)
-            optimizer.step()
-            if conditions.ema_decay:  # the weight average a first real step leaves
-                update_average(optimizer, params, conditions.ema_decay)
+            apply_update(optimizer, params, conditions.ema_decay)
         tag_state()
         hook = optimizer.register_step_pre_hook(lambda *_: setattr(tracker, "phase", "optimizer"))
         tracker.reset_peak()
